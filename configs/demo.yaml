@@ -1,0 +1,30 @@
+# The main job on the simulated `demo` dataset, sized for a CPU (DESIGN.md budget:
+# ~0.3 s per training frame on a 128 x 64 pillar grid with 3 agents).
+base: base.yaml
+name: world4v2x-demo
+data:
+  root: data/demo
+  lidar_range: [-51.2, -25.6, -3.0, 51.2, 25.6, 1.0]
+  voxel_size: [0.8, 0.8, 4.0]
+  max_pillars: 6000
+  eval_range: [-50.0, -25.0, -3.0, 50.0, 25.0, 1.0]
+  max_agents: 4
+  clip_length: 3
+  clip_stride: 2
+model:
+  encoder:
+    pfn_channels: 32
+    layer_nums: [1, 2, 2]
+    num_filters: [32, 64, 128]
+    num_upsample_filters: [64, 64, 64]
+    shrink_channels: 64
+    shrink_stride: 1
+  tce: {hidden_channels: 32}
+  cdr: {hidden_channels: 48, body_layers: 2}
+  head: {channels: 32}
+train:
+  batch_size: 2
+  epochs: 6
+  warmup_steps: 30
+  ckpt_every: 100
+  val_max_frames: 40

@@ -1,0 +1,5 @@
+# AttFuse-style baseline: per-cell attention fusion, frame-wise (no SOM/TCE/CDR).
+base: demo_framewise.yaml
+name: attfuse-demo
+model:
+  fusion: attention

@@ -1,0 +1,180 @@
+"""The ``world4v2x`` command."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("world4v2x")
+
+
+def _cmd_simulate(a) -> int:
+    from .sim import simulate_dataset
+
+    res = simulate_dataset(a.out, a.preset, a.scenarios, a.frames, a.seed, workers=a.workers, progress=not a.quiet)
+    n = sum(r["frames"] * r["agents"] for r in res)
+    print(f"wrote {len(res)} scenarios, {n} agent-frames to {a.out}")
+    return 0
+
+
+def _cmd_prepare(a) -> int:
+    from .data import prepare_cache
+
+    n = prepare_cache(a.dataset, progress=not a.quiet)
+    print(f"cached {n} agent-frames under {a.dataset} (.npy points, .json metadata)")
+    return 0
+
+
+def _cmd_show_frame(a) -> int:
+    from .config import load_config
+    from .data import CoopDataset
+    from .engine.evaluate import wild_for
+    from .viz import plot_frame
+
+    cfg = load_config(a.config, [f"data.root={a.dir}"])
+    wild = wild_for(cfg, a.setting)
+    ds = CoopDataset(cfg.data, wild, a.split)
+    names = [s.name for s in ds.scenarios]
+    scn = ds.scenarios[int(a.scenario)] if a.scenario.isdigit() and a.scenario not in names else None
+    if scn is None:
+        if a.scenario not in names:
+            print(f"error: no scenario '{a.scenario}' in {ds.root}/{a.split} (have {', '.join(names)})", file=sys.stderr)
+            return 2
+        scn = ds.scenarios[names.index(a.scenario)]
+    if not 0 <= a.frame < len(scn):
+        print(f"error: frame {a.frame} outside 0..{len(scn) - 1} of {scn.name}", file=sys.stderr)
+        return 2
+    ego = a.ego if a.ego is not None else ds.test_ego(scn)
+    if ego not in scn.cavs:
+        print(f"error: ego {ego} is not a CAV of {scn.name} (CAVs {scn.cavs})", file=sys.stderr)
+        return 2
+    s = ds.sample(scn, a.frame, ego, wild)
+    out = a.out or f"frame_{scn.name}_{scn.stems[a.frame]}.png"
+    plot_frame(s, out, extent=cfg.data.eval_range if not a.full else None)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_train(a) -> int:
+    from .config import load_config
+    from .engine.checkpoint import checkpoint_config, load_checkpoint
+    from .engine.train import train
+
+    if a.resume:
+        cfg = checkpoint_config(load_checkpoint(a.resume))
+        if a.config_or_overrides:
+            log.warning("--resume uses the run's stored config; ignoring %s", a.config_or_overrides)
+        out = a.out or (a.resume if Path(a.resume).is_dir() else str(Path(a.resume).parent))
+    else:
+        if not a.config_or_overrides:
+            print("error: train needs a CONFIG (path or shipped name, e.g. demo)", file=sys.stderr)
+            return 2
+        cfg = load_config(a.config_or_overrides[0], a.config_or_overrides[1:])
+        out = a.out or f"runs/{cfg.name}"
+    info = train(cfg, out, resume=a.resume, progress=not a.quiet, max_minutes=a.max_minutes)
+    print(f"trained {info['steps']}/{info['total_steps']} steps in {info['minutes']:.1f} min -> {out}")
+    return 0
+
+
+def _cmd_eval(a) -> int:
+    from .engine.demo import evaluate_checkpoint
+
+    settings = ["sync", "async"] if a.setting == "both" else [a.setting]
+    evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, a.overrides, out_dir=a.out, save_vis=a.save_vis,
+                        progress=not a.quiet, max_frames=a.max_frames)
+    return 0
+
+
+def _cmd_demo(a) -> int:
+    from .engine.demo import run_demo
+
+    run_demo(out=a.out, data=a.data, pretrained=a.pretrained, progress=not a.quiet, workers=a.workers)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="world4v2x",
+        description="V2X cooperative 3D detection with the World4V2X world model (OPV2V / V2XSet format).",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("simulate", help="write a simulated dataset in the OPV2V/V2XSet on-disk format",
+                       description="CARLA-free traffic + LiDAR simulator. Writes DIR/{train,validate,test}/<scenario>/"
+                                   "<agent>/<stem>.pcd|yaml exactly as OPV2V/V2XSet do. Presets: tiny (tests, seconds), "
+                                   "demo (the main job), opv2v-like (64-ch LiDAR, 2-5 CAVs), v2xset-like (32-ch, RSUs).")
+    s.add_argument("--out", required=True, help="dataset root to write")
+    s.add_argument("--preset", default="demo", help="tiny | demo | opv2v-like | v2xset-like")
+    s.add_argument("--scenarios", type=int, default=None, help="train scenarios (validate/test get a quarter, at least 1)")
+    s.add_argument("--frames", type=int, default=None, help="frames per scenario (10 Hz)")
+    s.add_argument("--seed", type=int, default=0, help="world seed: the same seed writes the same dataset")
+    s.add_argument("--workers", type=int, default=1, help="processes (one scenario each)")
+    s.set_defaults(fn=_cmd_simulate)
+
+    s = sub.add_parser("prepare", help="one-time binary cache (.npy points, .json yaml) used automatically")
+    s.add_argument("dataset", help="dataset root")
+    s.set_defaults(fn=_cmd_prepare)
+
+    s = sub.add_parser("show-frame", help="PNG of one cooperative frame: all agents' points in the ego frame, GT, agents")
+    s.add_argument("dir", help="dataset root")
+    s.add_argument("--split", default="test")
+    s.add_argument("--scenario", default="0", help="scenario name or index")
+    s.add_argument("--frame", type=int, default=0, help="frame index (position in the sorted stems)")
+    s.add_argument("--ego", type=int, default=None, help="ego CAV id (default: the smallest CAV id)")
+    s.add_argument("--setting", default="sync", choices=["sync", "async"])
+    s.add_argument("--config", default="demo", help="config for ranges (default: demo)")
+    s.add_argument("--full", action="store_true", help="do not crop the view to the evaluation range")
+    s.add_argument("--out", default=None, help="PNG path")
+    s.set_defaults(fn=_cmd_show_frame)
+
+    s = sub.add_parser("train", help="train a config: world4v2x train CONFIG [--out RUN] [--resume RUN] [key=value ...]")
+    s.add_argument("config_or_overrides", nargs="*", help="CONFIG (path or shipped name) then key=value overrides")
+    s.add_argument("--out", default=None, help="run folder (default runs/<name>)")
+    s.add_argument("--resume", default=None, help="run folder or checkpoint to continue exactly")
+    s.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this much time")
+    s.set_defaults(fn=_cmd_train)
+
+    s = sub.add_parser("eval", help="stream a split with the memory and write results.json + a table")
+    s.add_argument("checkpoint", help="run folder (best.pt, else latest.pt) or checkpoint file")
+    s.add_argument("--data", required=True, help="dataset root")
+    s.add_argument("--split", default="test")
+    s.add_argument("--setting", default="both", choices=["sync", "async", "both"])
+    s.add_argument("--out", default=None, help="output folder (default: eval_<split> beside the checkpoint)")
+    s.add_argument("--save-vis", action="store_true", help="write detection and map pictures")
+    s.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames (0: all)")
+    s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")
+    s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("demo", help="the main job: simulate, train 3 models, evaluate sync/async, write report.md")
+    s.add_argument("--out", default="runs/demo")
+    s.add_argument("--data", default="data/demo")
+    s.add_argument("--pretrained", action="store_true", help="use checkpoints/demo/*.pt instead of training")
+    s.add_argument("--workers", type=int, default=2, help="simulator processes")
+    s.set_defaults(fn=_cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    from .config import ConfigError
+    from .data import DatasetError
+    from .engine.checkpoint import CheckpointError
+    from .eval import EvalInputError
+    from .io import PCDError
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.fn(args) or 0)
+    except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, KeyError, ValueError) as exc:
+        if args.verbose:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,423 @@
+"""Strict, typed configuration.
+
+A config is a YAML file that may name a ``base`` file (relative to itself); the base is loaded
+first and the file's own keys override it, recursively. Every file is checked on its own against
+the dataclass schema below, so an unknown key or a wrong type is reported with the file that holds
+it. Derived sizes (pillar grid, BEV feature size, cell size) are properties computed here, once,
+and are never written in YAML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+
+class ConfigError(ValueError):
+    """A config file is malformed; the message names the file and the key."""
+
+
+# ----------------------------------------------------------------------------------------------
+# schema
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataConfig:
+    """Dataset layout, pillar grid and the cooperative setting of the OPV2V protocol."""
+
+    root: str = "data/demo"
+    # [xmin, ymin, zmin, xmax, ymax, zmax] of the pillar grid, metres, in each agent's LiDAR frame
+    lidar_range: list[float] = field(default_factory=lambda: [-140.8, -40.0, -3.0, 140.8, 40.0, 1.0])
+    voxel_size: list[float] = field(default_factory=lambda: [0.4, 0.4, 4.0])
+    max_points_per_pillar: int = 32
+    max_pillars: int = 32000
+    comm_range: float = 70.0
+    max_agents: int = 5
+    # a box counts when all 8 corners lie inside (ego frame)
+    eval_range: list[float] = field(default_factory=lambda: [-140.0, -40.0, -3.0, 140.0, 40.0, 1.0])
+    # own-body crop in each agent's LiDAR frame: [xmin, xmax, ymin, ymax]
+    body_box: list[float] = field(default_factory=lambda: [-1.95, 2.95, -1.1, 1.1])
+    clip_length: int = 4
+    clip_stride: int = 2
+    use_cache: bool = True
+
+
+@dataclass
+class WildConfig:
+    """The async / noisy / lossy setting (DESIGN.md sec. 3 and 7)."""
+
+    setting: Literal["sync", "async"] = "sync"
+    transmission_delay_ms: float = 200.0
+    backbone_delay_ms: float = 10.0
+    pose_noise_xy: float = 0.2  # metres, std
+    pose_noise_yaw: float = 0.2  # degrees, std
+    message_loss: float = 0.0  # probability that a non-ego message is dropped
+    seed: int = 0
+
+    @property
+    def delay_frames(self) -> int:
+        """Frames of delay for non-ego agents: floor(total ms / 100), 0 in sync."""
+        if self.setting == "sync":
+            return 0
+        return int(math.floor((self.transmission_delay_ms + self.backbone_delay_ms) / 100.0))
+
+    @property
+    def noisy(self) -> bool:
+        return self.setting == "async" and (self.pose_noise_xy > 0 or self.pose_noise_yaw > 0)
+
+
+@dataclass
+class EncoderConfig:
+    pfn_channels: int = 64
+    layer_nums: list[int] = field(default_factory=lambda: [3, 5, 8])
+    layer_strides: list[int] = field(default_factory=lambda: [2, 2, 2])
+    num_filters: list[int] = field(default_factory=lambda: [64, 128, 256])
+    upsample_strides: list[int] = field(default_factory=lambda: [1, 2, 4])
+    num_upsample_filters: list[int] = field(default_factory=lambda: [128, 128, 128])
+    shrink_channels: int = 256  # 0: keep the concatenated channels
+    shrink_stride: int = 2  # extra downsampling of the shrink conv (1 or 2)
+
+
+@dataclass
+class SOMConfig:
+    enabled: bool = True
+    m_min: float = 0.1
+    kernel_size: int = 3
+
+
+@dataclass
+class TCEConfig:
+    enabled: bool = True
+    hidden_channels: int = 64
+    phi_layers: int = 2
+    gru_layers: int = 2
+
+
+@dataclass
+class CDRConfig:
+    enabled: bool = True
+    steps: int = 2
+    alpha_bar_final: float = 0.5
+    schedule: Literal["linear", "cosine"] = "linear"
+    hidden_channels: int = 64
+    body_layers: int = 3
+    time_embed_dim: int = 32
+
+
+@dataclass
+class HeadConfig:
+    channels: int = 64
+    min_overlap: float = 0.1
+    min_radius: int = 2
+    top_k: int = 100
+
+
+@dataclass
+class ModelConfig:
+    method: str = "world4v2x"
+    mode: Literal["cooperative", "single"] = "cooperative"
+    fusion: str = "max"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    som: SOMConfig = field(default_factory=SOMConfig)
+    tce: TCEConfig = field(default_factory=TCEConfig)
+    cdr: CDRConfig = field(default_factory=CDRConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+
+
+@dataclass
+class LossConfig:
+    heatmap_weight: float = 1.0
+    offset_weight: float = 1.0
+    z_weight: float = 1.0
+    size_weight: float = 1.0
+    rot_weight: float = 1.0
+    focal_alpha: float = 2.0
+    focal_beta: float = 4.0
+
+
+@dataclass
+class PostConfig:
+    score_threshold: float = 0.2
+    nms_iou: float = 0.15
+    nms_pre: int = 1000
+    max_detections: int = 100
+    max_box_size: float = 6.0
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 4
+    epochs: int = 20
+    max_steps: int = 0  # 0: epochs decide
+    lr_schedule: Literal["cosine", "step", "constant"] = "cosine"
+    warmup_steps: int = 50
+    grad_clip: float = 10.0
+    num_workers: int = 0
+    seed: int = 0
+    # sync-then-async recipe: the last fraction of the steps trains on the async setting
+    async_finetune_fraction: float = 0.0
+    log_every: int = 10
+    ckpt_every: int = 200
+    eval_every: int = 0  # steps; 0: only at the end
+    val_max_frames: int = 200
+
+
+@dataclass
+class Config:
+    name: str
+    data: DataConfig = field(default_factory=DataConfig)
+    wild: WildConfig = field(default_factory=WildConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    post: PostConfig = field(default_factory=PostConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    # ---- derived sizes: computed once, here -------------------------------------------------
+    @property
+    def grid_size(self) -> tuple[int, int, int]:
+        """Pillar grid (nx, ny, nz) from lidar_range and voxel_size."""
+        r, v = self.data.lidar_range, self.data.voxel_size
+        return tuple(int(round((r[i + 3] - r[i]) / v[i])) for i in range(3))  # type: ignore[return-value]
+
+    @property
+    def feature_stride(self) -> int:
+        """Pillar cells per BEV feature cell after the backbone (and shrink)."""
+        e = self.model.encoder
+        s = e.layer_strides[0] // e.upsample_strides[0] if e.upsample_strides[0] >= 1 else 1
+        return s * (e.shrink_stride if e.shrink_channels > 0 else 1)
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        """(H, W) of the BEV feature maps: H along y, W along x."""
+        nx, ny, _ = self.grid_size
+        s = self.feature_stride
+        return ny // s, nx // s
+
+    @property
+    def bev_cell(self) -> tuple[float, float]:
+        """Metres per BEV feature cell (x, y)."""
+        s = self.feature_stride
+        return self.data.voxel_size[0] * s, self.data.voxel_size[1] * s
+
+    def validate(self, where: str = "config") -> None:
+        """Checks across fields; raises ConfigError naming the key."""
+        d, e = self.data, self.model.encoder
+        if len(d.lidar_range) != 6 or len(d.eval_range) != 6 or len(d.voxel_size) != 3:
+            raise ConfigError(f"{where}: data.lidar_range/eval_range need 6 numbers, voxel_size 3")
+        for i in range(3):
+            if d.lidar_range[i + 3] <= d.lidar_range[i]:
+                raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")
+            span = (d.lidar_range[i + 3] - d.lidar_range[i]) / d.voxel_size[i]
+            if abs(span - round(span)) > 1e-6:
+                raise ConfigError(
+                    f"{where}: data.voxel_size[{i}]={d.voxel_size[i]} does not divide the "
+                    f"lidar_range extent {d.lidar_range[i + 3] - d.lidar_range[i]}"
+                )
+        n = len(e.layer_nums)
+        for k in ("layer_strides", "num_filters", "upsample_strides", "num_upsample_filters"):
+            if len(getattr(e, k)) != n:
+                raise ConfigError(f"{where}: model.encoder.{k} must have {n} entries like layer_nums")
+        cum, first = 1, None
+        for i in range(n):
+            cum *= e.layer_strides[i]
+            if cum % e.upsample_strides[i]:
+                raise ConfigError(f"{where}: model.encoder.upsample_strides[{i}] must divide the cumulative stride {cum}")
+            res = cum // e.upsample_strides[i]
+            first = res if first is None else first
+            if res != first:
+                raise ConfigError(
+                    f"{where}: model.encoder.upsample_strides must bring every block to the same "
+                    f"resolution (block {i} lands at stride {res}, block 0 at {first})"
+                )
+        nx, ny, _ = self.grid_size
+        shrink = e.shrink_stride if e.shrink_channels > 0 else 1
+        if nx % cum or ny % cum or (nx // first) % shrink or (ny // first) % shrink:
+            raise ConfigError(
+                f"{where}: pillar grid {nx}x{ny} must be divisible by the backbone stride {cum} "
+                f"and, at stride {first}, by the shrink stride {shrink}"
+            )
+        if not 0.0 <= self.model.som.m_min < 1.0:
+            raise ConfigError(f"{where}: model.som.m_min must be in [0, 1)")
+        if self.model.cdr.steps < 1:
+            raise ConfigError(f"{where}: model.cdr.steps must be >= 1")
+        if not 0.0 < self.model.cdr.alpha_bar_final < 1.0:
+            raise ConfigError(f"{where}: model.cdr.alpha_bar_final must be in (0, 1)")
+        if not 0.0 <= self.wild.message_loss <= 1.0:
+            raise ConfigError(f"{where}: wild.message_loss must be a probability")
+        if d.max_agents < 1:
+            raise ConfigError(f"{where}: data.max_agents must be >= 1")
+        if d.clip_length < 1:
+            raise ConfigError(f"{where}: data.clip_length must be >= 1")
+
+
+# ----------------------------------------------------------------------------------------------
+# strict building
+# ----------------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _check_value(value: Any, tp: Any, key: str, where: str) -> Any:
+    """Checks ``value`` against annotation ``tp``; returns the (possibly int->float) value."""
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: key '{key}' must be a mapping, got {type(value).__name__}")
+        return _check_section(value, tp, key, where)
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{where}: key '{key}' must be one of {list(choices)}, got {value!r}")
+        return value
+    if origin is list:
+        (item_tp,) = get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: key '{key}' must be a list, got {type(value).__name__}")
+        return [_check_value(v, item_tp, f"{key}[{i}]", where) for i, v in enumerate(value)]
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: key '{key}' must be an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: key '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: key '{key}' must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: key '{key}': unsupported type {_type_name(tp)}")  # pragma: no cover
+
+
+def _check_section(raw: dict, cls: type, prefix: str, where: str) -> dict:
+    """Checks one (possibly partial) mapping against dataclass ``cls``; unknown keys are errors."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    out = {}
+    for k, v in raw.items():
+        full = f"{prefix}.{k}" if prefix else str(k)
+        if k not in names:
+            raise ConfigError(
+                f"{where}: unknown key '{full}' (known: {', '.join(sorted(names))})"
+            )
+        out[k] = _check_value(v, hints[k], full, where)
+    return out
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _instantiate(cls: type, raw: dict, prefix: str, where: str):
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        full = f"{prefix}.{f.name}" if prefix else f.name
+        if f.name in raw:
+            v = raw[f.name]
+            kwargs[f.name] = _instantiate(hints[f.name], v, full, where) if dataclasses.is_dataclass(hints[f.name]) else v
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{where}: missing required key '{full}'")
+    return cls(**kwargs)
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A path to a YAML file, or the name of a shipped config in ``configs/`` (``demo``)."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    cand = CONFIG_DIR / f"{name_or_path}.yaml"
+    if cand.is_file():
+        return cand
+    raise ConfigError(f"config '{name_or_path}': no such file, and no shipped config of that name in {CONFIG_DIR}")
+
+
+def _read_chain(path: Path, seen: tuple = ()) -> dict:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: 'base' chain loops back to itself")
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from exc
+    try:
+        raw = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: a config must be a mapping at the top level")
+    base = raw.pop("base", None)
+    checked = _check_section(raw, Config, "", str(path))
+    if base is None:
+        return checked
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: key 'base' must be a file name")
+    base_path = (path.parent / base) if not Path(base).is_absolute() else Path(base)
+    if not base_path.suffix:
+        base_path = base_path.with_suffix(".yaml")
+    return _merge(_read_chain(base_path, seen + (path,)), checked)
+
+
+def parse_overrides(overrides: list[str]) -> dict:
+    """``["train.lr=3e-4", "model.cdr.steps=3"]`` -> nested dict (values parsed as YAML)."""
+    out: dict = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"command line: override '{item}' must look like key.sub=value")
+        key, val = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(val)
+    return out
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Loads a config file (with its ``base`` chain) and command-line overrides, strictly."""
+    p = resolve_config_path(path)
+    raw = _read_chain(p)
+    if overrides:
+        raw = _merge(raw, _check_section(parse_overrides(overrides), Config, "", "command line"))
+    cfg = _instantiate(Config, raw, "", str(p))
+    cfg.validate(str(p))
+    return cfg
+
+
+def config_from_dict(raw: dict, where: str = "config") -> Config:
+    """Builds a Config from a resolved mapping (e.g. one stored in a checkpoint), strictly."""
+    cfg = _instantiate(Config, _check_section(raw, Config, "", where), "", where)
+    cfg.validate(where)
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Writes the resolved config (every key, no ``base``) as YAML."""
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))

@@ -1,0 +1,214 @@
+"""``world4v2x eval`` and the main job ``world4v2x demo``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import Config, load_config, parse_overrides, config_to_dict, config_from_dict, _merge
+from ..eval import ap_table, method_table
+from ..models import build_model
+from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
+from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
+from .train import default_device, train
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[3]
+DEMO_METHODS = {"world4v2x": "demo", "framewise": "demo_framewise", "single": "demo_single"}
+NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
+
+
+def load_trained(path, overrides: list[str] | None = None, data_root: str | None = None, device=None):
+    """Checkpoint (file or run folder) -> (model on ``device``, its config with overrides applied)."""
+    ck = load_checkpoint(path, map_location="cpu")
+    cfg = checkpoint_config(ck)
+    raw = config_to_dict(cfg)
+    if overrides:
+        raw = _merge(raw, parse_overrides(overrides))
+    if data_root is not None:
+        raw["data"]["root"] = str(data_root)
+    cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
+    model = build_model(cfg)
+    load_model_state(model, ck)
+    model.to(device or default_device()).eval()
+    return model, cfg, ck
+
+
+def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), overrides=None, out_dir=None,
+                        save_vis=False, progress=True, max_frames=0) -> dict:
+    """Streams ``split`` for each setting, writes ``results.json`` and ``results.md``."""
+    model, cfg, ck = load_trained(path, overrides, data)
+    out = Path(out_dir) if out_dir else Path(ck["path"]).parent / f"eval_{split}"
+    out.mkdir(parents=True, exist_ok=True)
+    all_res = {}
+    for setting in settings:
+        wild = wild_for(cfg, setting)
+        vis = _VisCollector(cfg) if save_vis else None
+        run = run_stream(model, cfg, split, wild, max_frames=max_frames, progress=progress, keep_outputs=vis)
+        all_res[setting] = results_dict(run, cfg, wild, split, describe_model(model, cfg, ck["path"]))
+        if vis is not None:
+            vis.save(out, f"{cfg.name}_{setting}")
+    write_json(all_res, out / "results.json")
+    md = [f"# {cfg.name} on {data} ({split})\n"]
+    for setting, r in all_res.items():
+        md.append(ap_table(r, f"{setting}"))
+        md.append(_extras_line(r))
+    md.append(method_table({cfg.name: all_res}))
+    (out / "results.md").write_text("\n".join(md))
+    print("\n".join(md))
+    print(f"wrote {out / 'results.json'}")
+    return all_res
+
+
+def _extras_line(r: dict) -> str:
+    s, c, lat = r["stability"], r["communication"], r["latency_ms_per_frame"]
+    return (f"stability: flip rate {s['flip_rate']:.3f} over {s['pairs']} consecutive GT pairs, centre jitter "
+            f"{s['centre_jitter_m']:.3f} m; communication {c['mean_mb_per_frame']:.3f} MB/frame "
+            f"(log2 bytes {c['log2_bytes']:.1f}); latency {lat['median']:.1f} ms/frame (median)\n")
+
+
+class _VisCollector:
+    """Keeps a few consecutive frames of the first scenario for the figures."""
+
+    def __init__(self, cfg: Config, start: int = 10, count: int = 4):
+        self.cfg, self.start, self.count = cfg, start, count
+        self.rows, self.maps, self.scenario = [], None, None
+
+    def __call__(self, fin, out, boxes, scores):
+        if self.scenario is None:
+            self.scenario = fin.scenario
+        if fin.scenario != self.scenario or not self.start <= fin.frame < self.start + self.count:
+            return
+        self.rows.append((fin.gt_boxes, boxes, f"frame {fin.frame}"))
+        if self.maps is None:
+            self.maps = {"observability M^": out.m_hat[0, 0].cpu().numpy()}
+            if out.belief is not None:
+                self.maps["temporal belief |h| (mean over channels)"] = out.belief[0].abs().mean(0).cpu().numpy()
+
+    def save(self, out: Path, tag: str):
+        from ..viz import plot_detection_sequence, plot_maps
+
+        if self.rows:
+            plot_detection_sequence([(tag, self.rows)], out / f"{tag}_detections.png", self.cfg.data.eval_range)
+        if self.maps:
+            plot_maps(self.maps, out / f"{tag}_maps.png", self.cfg.data.lidar_range)
+
+
+# ----------------------------------------------------------------------------------------------
+# the main job
+# ----------------------------------------------------------------------------------------------
+
+
+def _ensure_data(data: Path, workers: int, progress: bool) -> None:
+    from ..data import prepare_cache
+    from ..sim import simulate_dataset
+
+    marker = data / ".world4v2x-demo-complete"
+    if marker.is_file():
+        log.info("using the simulated dataset in %s", data)
+        return
+    t = time.time()
+    simulate_dataset(data, "demo", seed=0, workers=workers, progress=progress)
+    prepare_cache(data, progress=progress)
+    marker.write_text(json.dumps({"preset": "demo", "seed": 0, "seconds": time.time() - t}))
+
+
+def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True, workers=2) -> Path:
+    """Simulate -> train (or load) World4V2X, frame-wise, single -> evaluate -> report.md."""
+    t0 = time.time()
+    out, data = Path(out), Path(data)
+    out.mkdir(parents=True, exist_ok=True)
+    _ensure_data(data, workers, progress)
+    timings = {"simulate_and_cache_s": time.time() - t0}
+    ckpts = {}
+    for name, cfg_name in DEMO_METHODS.items():
+        if pretrained:
+            ck = REPO / "checkpoints" / "demo" / f"{name}.pt"
+            if not ck.is_file():
+                raise FileNotFoundError(f"{ck}: no shipped checkpoint; run the demo without --pretrained")
+            ckpts[name] = ck
+            continue
+        cfg = load_config(cfg_name, [f"data.root={data}"])
+        t = time.time()
+        info = train(cfg, out / name, progress=progress)
+        timings[f"train_{name}_s"] = time.time() - t
+        ckpts[name] = out / name / "latest.pt"
+        log.info("%s: %d steps in %.1f min", name, info["steps"], info["minutes"])
+
+    results, curves, vis_rows, maps = {}, {}, [], None
+    t = time.time()
+    for name, ck in ckpts.items():
+        model, cfg, _ = load_trained(ck, data_root=str(data))
+        results[name] = {}
+        for setting in ("sync", "async"):
+            collect = _VisCollector(cfg) if setting == "async" else None
+            run = run_stream(model, cfg, "test", wild_for(cfg, setting), progress=progress, keep_outputs=collect)
+            results[name][setting] = results_dict(run, cfg, wild_for(cfg, setting), "test", describe_model(model, cfg, ck))
+            if collect is not None:
+                vis_rows.append((name, collect.rows))
+                if name == "world4v2x":
+                    maps = collect.maps
+        if name in ("world4v2x", "framewise"):
+            pts = []
+            for lvl in NOISE_LEVELS:
+                if lvl == cfg.wild.pose_noise_xy == cfg.wild.pose_noise_yaw:
+                    r = results[name]["async"]
+                else:
+                    w = dataclasses.replace(wild_for(cfg, "async"), pose_noise_xy=lvl, pose_noise_yaw=lvl)
+                    r = results_dict(run_stream(model, cfg, "test", w, progress=progress), cfg, w, "test", {})
+                pts.append((lvl, r["ap"]["0.7"]["global"]))
+            curves[name] = pts
+    timings["evaluate_s"] = time.time() - t
+    timings["total_s"] = time.time() - t0
+
+    from ..viz import plot_detection_sequence, plot_maps, plot_noise_curve
+
+    demo_cfg = load_config("demo")
+    plot_detection_sequence(vis_rows, out / "fig5_detections.png", demo_cfg.data.eval_range)
+    if maps:
+        plot_maps(maps, out / "fig6_maps.png", demo_cfg.data.lidar_range)
+    plot_noise_curve(curves, out / "fig4_pose_noise.png")
+    write_json({"results": results, "pose_noise_ap07_global": curves, "timings": timings,
+                "checkpoints": {k: str(v) for k, v in ckpts.items()}}, out / "results.json")
+    report = _report(results, curves, timings, ckpts, data, pretrained)
+    (out / "report.md").write_text(report)
+    print(report)
+    print(f"wrote {out / 'report.md'}")
+    return out / "report.md"
+
+
+def _report(results, curves, timings, ckpts, data, pretrained) -> str:
+    lines = ["# World4V2X demo report", "",
+             f"Dataset: simulated `demo` preset in `{data}` (test split, fixed ego = smallest CAV id). "
+             f"Models: {'shipped checkpoints' if pretrained else 'trained in this run'} "
+             f"({', '.join(f'{k}: `{v}`' for k, v in ckpts.items())}).",
+             "Async = 200 ms transmission + 10 ms backbone delay (2 frames) and pose noise 0.2 m / 0.2 deg on non-ego agents.",
+             "", "## AP (paper Table 1 shape)", "", method_table(results, "global"), method_table(results, "local"),
+             "## Stability, communication, latency (async)", "",
+             "| Method | flip rate | centre jitter (m) | MB/frame | log2 bytes | ms/frame |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        a = r["async"]
+        lines.append(f"| {name} | {a['stability']['flip_rate']:.3f} | {a['stability']['centre_jitter_m']:.3f} | "
+                     f"{a['communication']['mean_mb_per_frame']:.3f} | {a['communication']['log2_bytes']:.1f} | "
+                     f"{a['latency_ms_per_frame']['median']:.1f} |")
+    lines += ["", "## AP@0.7 (global) against pose noise (async delay kept)", "", "| noise std | " + " | ".join(curves) + " |",
+              "|---|" + "---|" * len(curves)]
+    for i, lvl in enumerate(NOISE_LEVELS):
+        lines.append(f"| {lvl} | " + " | ".join(f"{100 * curves[n][i][1]:.2f}" for n in curves) + " |")
+    w, f = results.get("world4v2x"), results.get("framewise")
+    if w and f:
+        dw = 100 * (w["async"]["ap"]["0.7"]["global"] - f["async"]["ap"]["0.7"]["global"])
+        lines += ["", f"World4V2X minus frame-wise, async AP@0.7 (global): {dw:+.2f} points."]
+    lines += ["", "## Figures", "", "- `fig5_detections.png`: detections (green) against GT (red) on consecutive async frames",
+              "- `fig6_maps.png`: observability M^ and temporal belief h of World4V2X",
+              "- `fig4_pose_noise.png`: AP@0.7 against pose-noise level", "",
+              "![fig5](fig5_detections.png)", "", "![fig6](fig6_maps.png)", "", "![fig4](fig4_pose_noise.png)", "",
+              "## Timings (s)", "", *(f"- {k}: {v:.0f}" for k, v in timings.items()), ""]
+    return "\n".join(lines)

@@ -1,0 +1,113 @@
+"""Streaming inference over a split and the project's results file."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import Config, WildConfig
+from ..data import CoopDataset, StreamDataset, collate
+from ..eval import evaluate, postprocess, summarize_comm, temporal_stability
+from ..models.heads import decode_boxes
+
+log = logging.getLogger(__name__)
+
+
+def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndarray]]:
+    """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
+    p = cfg.post
+    res = []
+    for boxes, scores in decode_boxes(out.maps, model.grid, cfg.model.head.top_k):
+        b, s = postprocess(
+            boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),
+            score_threshold=p.score_threshold, nms_iou=p.nms_iou, nms_pre=p.nms_pre,
+            max_detections=p.max_detections, max_box_size=p.max_box_size, eval_range=cfg.data.eval_range,
+        )
+        res.append((b, s))
+    return res
+
+
+@torch.no_grad()
+def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None = None, root=None,
+               max_frames: int = 0, progress: bool = True, keep_outputs=None, num_workers: int = 0) -> dict:
+    """Streams every scenario of ``split`` in frame order (fixed ego, memory carried and reset at
+    scenario boundaries). Returns frames (for AP / stability), bytes and latencies per frame.
+
+    ``keep_outputs``: optional callable(frame_input, model_output, boxes, scores) for figures.
+    """
+    from tqdm import tqdm
+
+    net = model.module if hasattr(model, "module") else model
+    net.eval()
+    net.reset()
+    wild = wild or cfg.wild
+    base = CoopDataset(cfg.data, wild, split, root=root)
+    ds = StreamDataset(base, cfg, wild, max_frames=max_frames)
+    dev = next(net.parameters()).device
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=num_workers,
+                                         collate_fn=lambda f: f)
+    frames, nbytes, lat = [], [], []
+    for fin in tqdm(loader, total=len(ds), desc=f"eval {split}/{wild.setting}", disable=not progress, leave=False):
+        batch = collate([fin]).to(dev)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t0 = time.perf_counter()
+        out = net.step(batch)
+        (boxes, scores), = boxes_from_output(out, net, cfg)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        lat.append(1000.0 * (time.perf_counter() - t0))
+        nbytes.append(out.bytes_sent[0])
+        frames.append({"pred_boxes": boxes, "pred_scores": scores, "gt_boxes": fin.gt_boxes.astype(np.float64),
+                       "gt_ids": fin.gt_ids, "scenario": fin.scenario, "frame": fin.frame})
+        if keep_outputs is not None:
+            keep_outputs(fin, out, boxes, scores)
+    return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
+
+
+def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
+    """The content of results.json: AP (both orders), stability, communication, latency, context."""
+    res = evaluate(run["frames"])
+    lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)
+    return {
+        **res,
+        "stability": temporal_stability(run["frames"]),
+        "communication": summarize_comm(run["bytes"]),
+        "latency_ms_per_frame": {"median": float(np.median(lat)), "mean": float(lat.mean()), "frames": len(run["latency_ms"])},
+        "dataset": run["dataset"],
+        "split": split,
+        "frames": len(run["frames"]),
+        "setting": dataclasses.asdict(wild) | {"delay_frames": wild.delay_frames},
+        "eval_range": list(cfg.data.eval_range),
+        "ap_orders": {"local": "per-frame lists concatenated in frame order (OpenCOOD default, OPV2V paper)",
+                      "global": "all detections of the split sorted by score (standard)"},
+        "model": model_desc,
+        "loader_stats": run["stats"],
+    }
+
+
+def wild_for(cfg: Config, setting: str) -> WildConfig:
+    """The config's wild block with the setting switched (sync: no delay, exact poses)."""
+    return dataclasses.replace(cfg.wild, setting=setting)
+
+
+def describe_model(model, cfg: Config, source: str) -> dict:
+    net = model.module if hasattr(model, "module") else model
+    return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion,
+            "som": cfg.model.som.enabled, "tce": cfg.model.tce.enabled, "cdr": cfg.model.cdr.enabled,
+            "cdr_steps": cfg.model.cdr.steps, "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
+
+
+def write_json(obj, path) -> None:
+    import json
+    import os
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)

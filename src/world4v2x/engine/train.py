@@ -1,0 +1,208 @@
+"""Training: clips of L frames, truncated back-propagation through each clip, reads top to bottom.
+
+Multi-GPU / multi-node: launch the same command with ``torchrun``; each process takes its share
+of every global batch and DistributedDataParallel (NCCL on GPUs, gloo on CPUs) averages the
+gradients. One DDP forward per step: the whole clip runs inside ``ClipObjective.forward``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..config import Config, save_config
+from ..data import ClipDataset, CoopDataset, DatasetError, collate_clips
+from ..losses import detection_loss
+from ..models import build_model
+from ..models.heads import batch_targets
+from .checkpoint import load_checkpoint, load_model_state, save_checkpoint
+from .evaluate import results_dict, run_stream, wild_for, describe_model, write_json
+
+log = logging.getLogger(__name__)
+
+
+def get_lr(step: int, total: int, cfg: Config) -> float:
+    """Linear warm-up, then the configured decay (cosine to 5 %, step x0.1 at 2/3, or constant)."""
+    t = cfg.train
+    if t.warmup_steps > 0 and step < t.warmup_steps:
+        return t.lr * (step + 1) / t.warmup_steps
+    if t.lr_schedule == "constant" or total <= t.warmup_steps:
+        return t.lr
+    frac = (step - t.warmup_steps) / max(1, total - t.warmup_steps)
+    if t.lr_schedule == "step":
+        return t.lr * (0.1 if frac >= 2 / 3 else 1.0)
+    return t.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+class ClipObjective(nn.Module):
+    """Runs the model over a clip (memory carried frame to frame) and returns the mean loss."""
+
+    def __init__(self, model: nn.Module, cfg: Config):
+        super().__init__()
+        self.model = model
+        self.cfg = cfg
+
+    def forward(self, steps: list) -> dict:
+        cfg, net = self.cfg, self.model
+        state, terms = None, {}
+        for batch in steps:
+            out = net(batch, state)
+            state = out.state
+            tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
+                               cfg.model.head.min_overlap, cfg.model.head.min_radius)
+            loss = detection_loss(out.maps, tg, **dataclasses.asdict(cfg.loss))
+            for k, v in loss.items():
+                terms[k] = terms.get(k, 0.0) + v / len(steps)
+        return terms
+
+
+def _dist_setup():
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, None
+    import torch.distributed as dist
+
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend)
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = torch.device("cuda", local) if backend == "nccl" else None
+    if dev is not None:
+        torch.cuda.set_device(dev)
+    return dist.get_rank(), world, dev
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def _batches(n_items: int, batch: int, seed: int, epoch: int) -> list[list[int]]:
+    g = torch.Generator().manual_seed(seed * 1000 + epoch)
+    perm = torch.randperm(n_items, generator=g).tolist()
+    return [perm[i : i + batch] for i in range(0, n_items - batch + 1, batch)] or [perm]
+
+
+def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True, max_steps: int | None = None,
+          max_minutes: float | None = None, device: torch.device | None = None, validate: bool = True) -> dict:
+    """Trains ``cfg`` into ``out_dir`` (latest.pt, best.pt, config.yaml, TensorBoard events).
+
+    ``resume``: a run folder or checkpoint to continue exactly where it stopped. ``max_steps``
+    stops early at that global step (the schedule still spans the configured length), so a run
+    can be split into pieces that add up to the uninterrupted run.
+    """
+    from tqdm import tqdm
+
+    rank, world, ddp_dev = _dist_setup()
+    device = ddp_dev or device or default_device()
+    out = Path(out_dir)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out / "config.yaml")
+    torch.manual_seed(cfg.train.seed)
+
+    model = build_model(cfg).to(device)
+    objective = ClipObjective(model, cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    step, best = 0, None
+    if resume:
+        ck = load_checkpoint(resume, map_location=device)
+        load_model_state(model, ck)
+        opt.load_state_dict(ck["optimizer"])
+        step, best = ck["step"], ck["best"]
+        torch.set_rng_state(ck["rng_torch"].cpu())
+        log.info("resumed %s at step %d", ck["path"], step)
+    runner = objective
+    if world > 1:
+        runner = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
+
+    base = CoopDataset(cfg.data, cfg.wild, "train")
+    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if cfg.train.async_finetune_fraction > 0 else cfg.wild)
+    async_clips = ClipDataset(base, cfg, wild_for(cfg, "async")) if cfg.train.async_finetune_fraction > 0 else None
+    global_batch = cfg.train.batch_size * world
+    per_epoch = max(1, len(sync_clips) // global_batch)
+    total = cfg.train.max_steps or cfg.train.epochs * per_epoch
+    async_from = int(round(total * (1 - cfg.train.async_finetune_fraction))) if async_clips else total + 1
+    stop_at = min(total, max_steps) if max_steps else total
+
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+    t_start = time.time()
+    bar = tqdm(total=stop_at, initial=step, desc=f"train {cfg.name}", disable=not progress or rank != 0)
+    last_loss = float("nan")
+    while step < stop_at:
+        epoch = step // per_epoch
+        clips = async_clips if step >= async_from else sync_clips
+        clips.set_epoch(epoch)
+        order = _batches(len(clips), global_batch, cfg.train.seed, epoch)
+        idx = order[step % per_epoch % len(order)]
+        mine = idx[rank::world]
+        steps = [b.to(device) for b in collate_clips([clips[i] for i in mine])]
+        for g in opt.param_groups:
+            g["lr"] = get_lr(step, total, cfg)
+        model.train()
+        terms = runner(steps)
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        if cfg.train.grad_clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+        opt.step()
+        step += 1
+        last_loss = float(terms["total"].detach())
+        if rank == 0:
+            bar.update(1)
+            bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+            if step % cfg.train.log_every == 0 or step == stop_at:
+                for k, v in terms.items():
+                    writer.add_scalar(f"loss/{k}", float(v.detach()), step)
+                writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
+            if step % cfg.train.ckpt_every == 0 and step < stop_at:
+                save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
+            if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
+                best = _validate(model, cfg, out, writer, step, best, opt, epoch)
+        if max_minutes and time.time() - t_start > 60 * max_minutes:
+            log.warning("time budget of %.1f min reached at step %d of %d", max_minutes, step, total)
+            break
+    bar.close()
+    info = {"steps": step, "total_steps": total, "minutes": (time.time() - t_start) / 60, "last_loss": last_loss}
+    if rank == 0:
+        save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=step // per_epoch, best=best,
+                        extra={"train": info})
+        if validate:
+            best = _validate(model, cfg, out, writer, step, best, opt, step // per_epoch)
+        writer.close()
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    info["best_val"] = best
+    return info
+
+
+def _validate(model, cfg, out: Path, writer, step, best, opt, epoch):
+    """AP on the validation split (sync); best.pt keeps the best mean of AP@0.5 and AP@0.7 (global)."""
+    try:
+        run = run_stream(model, cfg, "validate", wild_for(cfg, "sync"), max_frames=cfg.train.val_max_frames, progress=False)
+    except DatasetError as exc:
+        log.warning("no validation: %s", exc)
+        return best
+    res = results_dict(run, cfg, wild_for(cfg, "sync"), "validate", describe_model(model, cfg, out))
+    score = 0.5 * (res["ap"]["0.5"]["global"] + res["ap"]["0.7"]["global"])
+    for thr, v in res["ap"].items():
+        writer.add_scalar(f"val/ap{thr}_global", v["global"], step)
+        writer.add_scalar(f"val/ap{thr}_local", v["local"], step)
+    write_json(res, out / f"val_step{step}.json")
+    if best is None or score > best:
+        best = score
+        save_checkpoint(out / "best.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
+    model.train()
+    return best

@@ -1,0 +1,121 @@
+"""The one AP implementation of the project (OPV2V/V2XSet protocol, DESIGN.md sec. 5 and 7).
+
+Per frame, detections in score order are matched greedily to the remaining GT box of highest
+BEV rotated IoU; a match at IoU >= threshold is a true positive and uses that GT box up. The
+per-frame TP/FP flags are then ordered in two ways, always labelled:
+
+* ``local``: the per-frame lists concatenated in frame order (OpenCOOD's default, what the OPV2V
+  paper reported);
+* ``global``: all detections of the split sorted by score (the standard).
+
+VOC all-point AP: recall 0 / precision 0 prepended, recall 1 / precision 0 appended, the
+precision envelope made monotone, then the sum of recall steps times precision.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import bev_iou
+
+DEFAULT_THRESHOLDS = (0.3, 0.5, 0.7)
+
+
+class EvalInputError(ValueError):
+    """Bad evaluation input; the message names the frame and the field."""
+
+
+def _as_boxes(x, name: str, i: int) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.size == 0:
+        return np.zeros((0, 7))
+    if a.ndim != 2 or a.shape[1] != 7:
+        raise EvalInputError(f"frame {i}: '{name}' must be (N, 7) boxes (x, y, z, dx, dy, dz, yaw), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise EvalInputError(f"frame {i}: '{name}' holds NaN or infinite values")
+    if (a[:, 3:6] <= 0).any():
+        raise EvalInputError(f"frame {i}: '{name}' holds boxes with zero or negative size")
+    return a
+
+
+def check_frames(frames) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Validates ``frames`` (list of dicts) -> list of (pred_boxes, pred_scores, gt_boxes) copies."""
+    if frames is None or len(frames) == 0:
+        raise EvalInputError("evaluation split is empty: no frames to evaluate")
+    out = []
+    for i, f in enumerate(frames):
+        for k in ("pred_boxes", "pred_scores", "gt_boxes"):
+            if k not in f:
+                raise EvalInputError(f"frame {i}: missing '{k}'")
+        pb = _as_boxes(f["pred_boxes"], "pred_boxes", i)
+        gt = _as_boxes(f["gt_boxes"], "gt_boxes", i)
+        ps = np.asarray(f["pred_scores"], dtype=np.float64).reshape(-1)
+        if len(ps) != len(pb):
+            raise EvalInputError(f"frame {i}: {len(pb)} pred_boxes but {len(ps)} pred_scores")
+        if not np.isfinite(ps).all():
+            raise EvalInputError(f"frame {i}: 'pred_scores' holds NaN or infinite values")
+        out.append((pb, ps, gt))
+    return out
+
+
+def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy matching of one frame.
+
+    Returns ``(order, tp)``: ``order`` the detections' indices by descending score (stable), and
+    ``tp`` (len(thresholds), N) bool flags in that order.
+    """
+    order = np.argsort(-scores, kind="stable")
+    tp = np.zeros((len(thresholds), len(pred)), dtype=bool)
+    if len(pred) == 0 or len(gt) == 0:
+        return order, tp
+    iou = bev_iou(pred[order], gt)
+    for k, thr in enumerate(thresholds):
+        used = np.zeros(len(gt), dtype=bool)
+        for d in range(len(order)):
+            cand = np.where(used, -1.0, iou[d])
+            j = int(np.argmax(cand))
+            if cand[j] >= thr:
+                used[j] = True
+                tp[k, d] = True
+    return order, tp
+
+
+def voc_ap(tp: np.ndarray, num_gt: int) -> float:
+    """VOC all-point AP of a TP flag sequence already in ranking order."""
+    if num_gt == 0:
+        return 0.0
+    tp = np.asarray(tp, dtype=np.float64)
+    ctp = np.cumsum(tp)
+    cfp = np.cumsum(1.0 - tp)
+    rec = ctp / num_gt
+    prec = ctp / np.maximum(ctp + cfp, np.finfo(np.float64).eps)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[0.0], prec, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    idx = np.nonzero(mrec[1:] != mrec[:-1])[0] + 1
+    return float(np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx]))
+
+
+def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS) -> dict:
+    """AP of a split in both orders.
+
+    ``frames``: list of dicts with ``pred_boxes`` (N, 7), ``pred_scores`` (N,), ``gt_boxes``
+    (M, 7), boxes (x, y, z, dx, dy, dz, yaw) in the ego frame. Inputs are not mutated. Returns
+    ``{"ap": {"0.3": {"local": .., "global": ..}, ...}, "num_gt": .., "num_pred": ..}``.
+    """
+    data = check_frames(frames)
+    thr = tuple(float(t) for t in iou_thresholds)
+    tps, scores = [], []
+    num_gt = 0
+    for pb, ps, gt in data:
+        order, tp = match_frame(pb, ps, gt, thr)
+        tps.append(tp)
+        scores.append(ps[order])
+        num_gt += len(gt)
+    tp_local = np.concatenate(tps, axis=1) if tps else np.zeros((len(thr), 0), bool)
+    all_scores = np.concatenate(scores) if scores else np.zeros(0)
+    g = np.argsort(-all_scores, kind="stable")
+    ap = {}
+    for k, t in enumerate(thr):
+        ap[f"{t:.1f}"] = {"local": voc_ap(tp_local[k], num_gt), "global": voc_ap(tp_local[k][g], num_gt)}
+    return {"ap": ap, "num_gt": int(num_gt), "num_pred": int(len(all_scores))}

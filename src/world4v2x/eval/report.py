@@ -1,0 +1,29 @@
+"""Results as JSON and markdown tables."""
+
+from __future__ import annotations
+
+
+def ap_table(results: dict, title: str = "") -> str:
+    """One results dict (``evaluate`` output) -> markdown table, both orders labelled."""
+    rows = ["| IoU | AP (global sort) | AP (local sort, OpenCOOD/OPV2V paper) |", "|---|---|---|"]
+    for thr, v in results["ap"].items():
+        rows.append(f"| {thr} | {100 * v['global']:.2f} | {100 * v['local']:.2f} |")
+    head = f"**{title}** (GT {results['num_gt']}, detections {results['num_pred']})\n\n" if title else ""
+    return head + "\n".join(rows) + "\n"
+
+
+def method_table(rows: dict, order: str = "global") -> str:
+    """Paper Table 1 shape: rows = methods, columns = sync/async AP@0.5 and AP@0.7.
+
+    ``rows``: method -> {"sync": evaluate-output, "async": evaluate-output}.
+    """
+    out = [f"| Method | Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |  ({order} sort)",
+           "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        cells = []
+        for setting in ("sync", "async"):
+            for thr in ("0.5", "0.7"):
+                v = r.get(setting)
+                cells.append(f"{100 * v['ap'][thr][order]:.2f}" if v else "-")
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,37 @@
+"""Detection losses (inputs as arguments): Gaussian focal loss on the heatmap, L1 on regressions."""
+
+from __future__ import annotations
+
+import torch
+
+
+def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """CenterNet focal loss; ``logits`` and ``target`` (B, 1, H, W); normalised by the positives."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).to(p.dtype)
+    neg = 1 - pos
+    pos_loss = -torch.log(p) * (1 - p) ** alpha * pos
+    neg_loss = -torch.log(1 - p) * p**alpha * (1 - target) ** beta * neg
+    n = pos.sum().clamp(min=1.0)
+    return (pos_loss.sum() + neg_loss.sum()) / n
+
+
+def gather_regression(pred: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B, k, H, W) maps, (B, K) flat indices -> (B, K, k)."""
+    b, k = pred.shape[:2]
+    flat = pred.view(b, k, -1)
+    return flat.gather(2, index[:, None].expand(-1, k, -1)).transpose(1, 2)
+
+
+def detection_loss(maps: dict, targets: dict, *, heatmap_weight: float, offset_weight: float, z_weight: float,
+                   size_weight: float, rot_weight: float, focal_alpha: float = 2.0, focal_beta: float = 4.0) -> dict:
+    """Weighted CenterPoint loss. ``targets`` holds tensors from ``build_targets`` stacked over B."""
+    hm = gaussian_focal_loss(maps["heatmap"], targets["heatmap"][:, None], focal_alpha, focal_beta)
+    mask = targets["mask"].to(maps["heatmap"].dtype)[..., None]
+    n = mask.sum().clamp(min=1.0)
+    terms = {"heatmap": heatmap_weight * hm}
+    for name, w in (("offset", offset_weight), ("z", z_weight), ("size", size_weight), ("rot", rot_weight)):
+        pred = gather_regression(maps[name], targets["index"])
+        terms[name] = w * (torch.abs(pred - targets[name]) * mask).sum() / n
+    terms["total"] = sum(terms.values())
+    return terms

@@ -1,0 +1,3 @@
+from .pointpillars import BEVBackbone, PillarVFE, PointPillars, scatter_to_bev
+
+__all__ = ["BEVBackbone", "PillarVFE", "PointPillars", "scatter_to_bev"]

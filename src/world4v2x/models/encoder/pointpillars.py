@@ -1,0 +1,111 @@
+"""PointPillars encoder (per agent, in its own LiDAR frame): PillarVFE -> scatter -> BEV backbone."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+
+class PillarVFE(nn.Module):
+    """Pillar feature net: decorate points to 10 features, linear + BN + ReLU, max over points.
+
+    Features per point: x, y, z, intensity, offsets to the pillar's point mean (3) and to the
+    pillar centre (3). Padding slots are zeroed before and after the linear layer.
+    """
+
+    def __init__(self, *, out_channels: int = 64, voxel_size=(0.4, 0.4, 4.0), lidar_range=(-140.8, -40, -3, 140.8, 40, 1)):
+        super().__init__()
+        self.register_buffer("voxel", torch.tensor(voxel_size[:3], dtype=torch.float32), persistent=False)
+        self.register_buffer("origin", torch.tensor(lidar_range[:3], dtype=torch.float32), persistent=False)
+        self.linear = nn.Linear(10, out_channels, bias=False)
+        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+        self.out_channels = out_channels
+
+    def forward(self, points: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        """(P, T, 4) points, (P,) counts, (P, 3) (row, iy, ix) -> (P, C) pillar features."""
+        p, t, _ = points.shape
+        if p == 0:
+            return points.new_zeros((0, self.out_channels))
+        mask = (torch.arange(t, device=points.device)[None, :] < counts[:, None]).to(points.dtype)[..., None]
+        xyz = points[..., :3]
+        mean = (xyz * mask).sum(1, keepdim=True) / counts.clamp(min=1).to(points.dtype)[:, None, None]
+        centre = torch.stack(
+            [
+                (coords[:, 2].to(points.dtype) + 0.5) * self.voxel[0] + self.origin[0],
+                (coords[:, 1].to(points.dtype) + 0.5) * self.voxel[1] + self.origin[1],
+                torch.full_like(coords[:, 0], 0).to(points.dtype) + self.origin[2] + 0.5 * self.voxel[2],
+            ],
+            dim=1,
+        )[:, None, :]
+        feats = torch.cat([points, xyz - mean, xyz - centre], dim=-1) * mask
+        x = self.linear(feats)  # (P, T, C)
+        x = self.norm(x.reshape(p * t, -1)).reshape(p, t, -1)
+        x = torch.relu(x) * mask
+        return x.max(dim=1).values
+
+
+def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int) -> torch.Tensor:
+    """(P, C) pillar features at (row, iy, ix) -> (rows, C, ny, nx) canvas (vectorised)."""
+    c = feats.shape[1]
+    canvas = feats.new_zeros((rows * ny * nx, c))
+    if len(feats):
+        lin = coords[:, 0] * (ny * nx) + coords[:, 1] * nx + coords[:, 2]
+        canvas.index_copy_(0, lin, feats)
+    return canvas.view(rows, ny, nx, c).permute(0, 3, 1, 2).contiguous()
+
+
+def _conv_bn(cin, cout, stride=1):
+    return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU()]
+
+
+class BEVBackbone(nn.Module):
+    """SECOND/PointPillars 2-D backbone: strided blocks, upsampled to one resolution, concatenated,
+    then an optional shrink conv (OpenCOOD's fusion models shrink 384 -> 256 at half resolution)."""
+
+    def __init__(self, *, in_channels: int, layer_nums, layer_strides, num_filters, upsample_strides,
+                 num_upsample_filters, shrink_channels: int = 0, shrink_stride: int = 1):
+        super().__init__()
+        self.blocks = nn.ModuleList()
+        self.deblocks = nn.ModuleList()
+        cin = in_channels
+        for n, s, f, u, uf in zip(layer_nums, layer_strides, num_filters, upsample_strides, num_upsample_filters):
+            layers = _conv_bn(cin, f, s)
+            for _ in range(n):
+                layers += _conv_bn(f, f)
+            self.blocks.append(nn.Sequential(*layers))
+            if u > 1:
+                up = [nn.ConvTranspose2d(f, uf, u, stride=u, bias=False)]
+            else:
+                up = [nn.Conv2d(f, uf, 1, bias=False)]
+            self.deblocks.append(nn.Sequential(*up, nn.BatchNorm2d(uf, eps=1e-3, momentum=0.01), nn.ReLU()))
+            cin = f
+        cat = sum(num_upsample_filters)
+        if shrink_channels > 0:
+            self.shrink = nn.Sequential(*_conv_bn(cat, shrink_channels, shrink_stride))
+            self.out_channels = shrink_channels
+        else:
+            self.shrink = nn.Identity()
+            self.out_channels = cat
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        ups = []
+        for block, de in zip(self.blocks, self.deblocks):
+            x = block(x)
+            ups.append(de(x))
+        return self.shrink(torch.cat(ups, dim=1))
+
+
+class PointPillars(nn.Module):
+    """Pillars of all agents (stacked) -> (sum N, D, H, W) BEV features, each in its own frame."""
+
+    def __init__(self, *, grid_size, voxel_size, lidar_range, pfn_channels: int = 64, **backbone):
+        super().__init__()
+        self.nx, self.ny = int(grid_size[0]), int(grid_size[1])
+        self.vfe = PillarVFE(out_channels=pfn_channels, voxel_size=voxel_size, lidar_range=lidar_range)
+        self.backbone = BEVBackbone(in_channels=pfn_channels, **backbone)
+        self.out_channels = self.backbone.out_channels
+
+    def forward(self, pillars, counts, coords, rows: int) -> torch.Tensor:
+        feats = self.vfe(pillars, counts, coords)
+        bev = scatter_to_bev(feats, coords, rows, self.nx, self.ny)
+        return self.backbone(bev)

@@ -1,0 +1,67 @@
+import pytest
+import yaml
+
+from world4v2x.config import ConfigError, config_from_dict, config_to_dict, load_config, save_config
+
+
+def test_shipped_configs_load_and_derive_sizes():
+    c = load_config("opv2v")
+    assert c.grid_size == (704, 200, 1)
+    assert c.bev_shape == (50, 176)  # OpenCOOD fusion resolution: 0.4 m x stride 2 x shrink 2
+    assert c.bev_cell == pytest.approx((1.6, 1.6))
+    d = load_config("demo")
+    assert d.grid_size == (128, 64, 1) and d.bev_shape == (32, 64)
+    assert load_config("demo_single").model.mode == "single"
+    fw = load_config("demo_framewise").model
+    assert not (fw.som.enabled or fw.tce.enabled or fw.cdr.enabled)
+
+
+def _write(p, data):
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def test_thin_override_and_cli_override(tmp_path):
+    _write(tmp_path / "b.yaml", {"name": "b", "train": {"lr": 0.01, "batch_size": 8}})
+    f = _write(tmp_path / "x.yaml", {"base": "b.yaml", "name": "x", "train": {"lr": 0.5}})
+    c = load_config(f, ["model.cdr.steps=3", "wild.setting=async"])
+    assert c.train.lr == 0.5 and c.train.batch_size == 8
+    assert c.model.cdr.steps == 3 and c.wild.setting == "async" and c.wild.delay_frames == 2
+
+
+def test_unknown_key_names_file_and_key(tmp_path):
+    f = _write(tmp_path / "bad.yaml", {"name": "x", "model": {"cdr": {"stepz": 2}}})
+    with pytest.raises(ConfigError) as e:
+        load_config(f)
+    assert "bad.yaml" in str(e.value) and "model.cdr.stepz" in str(e.value)
+
+
+def test_wrong_type_and_missing_required(tmp_path):
+    f = _write(tmp_path / "t.yaml", {"name": "x", "train": {"batch_size": "four"}})
+    with pytest.raises(ConfigError, match=r"t.yaml.*train.batch_size.*integer"):
+        load_config(f)
+    f2 = _write(tmp_path / "m.yaml", {"train": {"lr": 0.1}})
+    with pytest.raises(ConfigError, match=r"m.yaml.*missing required key 'name'"):
+        load_config(f2)
+    f3 = _write(tmp_path / "l.yaml", {"name": "x", "wild": {"setting": "later"}})
+    with pytest.raises(ConfigError, match="wild.setting"):
+        load_config(f3)
+    with pytest.raises(ConfigError, match="command line.*data.nope"):
+        load_config("demo", ["data.nope=1"])
+
+
+def test_derived_sizes_are_checked(tmp_path):
+    f = _write(tmp_path / "g.yaml", {"base": str((load_config.__globals__["CONFIG_DIR"] / "demo.yaml")), "name": "g",
+                                     "data": {"voxel_size": [0.7, 0.7, 4.0]}})
+    with pytest.raises(ConfigError, match="voxel_size"):
+        load_config(f)
+
+
+def test_resolved_config_round_trip(tmp_path):
+    c = load_config("demo", ["train.lr=0.002"])
+    save_config(c, tmp_path / "r.yaml")
+    raw = yaml.safe_load((tmp_path / "r.yaml").read_text())
+    assert "grid_size" not in str(raw)  # derived sizes never written
+    c2 = config_from_dict(raw)
+    assert config_to_dict(c2) == config_to_dict(c)
+    assert load_config(tmp_path / "r.yaml").train.lr == 0.002

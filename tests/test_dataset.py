@@ -1,0 +1,181 @@
+import dataclasses
+import os
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from world4v2x.config import DataConfig, WildConfig, load_config
+from world4v2x.data import (ClipDataset, CoopDataset, DatasetError, StreamDataset, collate, collate_clips, index_split,
+                            prepare_cache, prepare_frame, voxelize)
+from world4v2x.geometry import pose_to_matrix
+
+DATA = DataConfig(eval_range=[-100, -40, -3, 100, 40, 1], use_cache=True)
+SYNC = WildConfig()
+ASYNC = WildConfig(setting="async", seed=7)
+
+
+def _ds(root, wild=SYNC, **kw):
+    return CoopDataset(dataclasses.replace(DATA, **kw), wild, "test", root=root)
+
+
+def test_index_and_roles(handmade):
+    (scn,) = index_split(handmade, "test")
+    assert scn.agents == [-1, 10, 20, 30] and scn.rsus == [-1] and scn.cavs == [10, 20, 30]
+    assert scn.stems == [f"{68 + 2 * t:06d}" for t in range(6)]
+    ds = _ds(handmade)
+    assert ds.test_ego(scn) == 10  # smallest CAV id, never the RSU
+
+
+def test_sample_members_gt_and_body(handmade):
+    ds = _ds(handmade)
+    scn = ds.scenarios[0]
+    s = ds.sample(scn, 3, 10)
+    ids = [a.agent_id for a in s.agents]
+    assert ids[0] == 10 and set(ids) == {10, 20, -1}  # CAV 30 is 500 m away: out of range
+    assert [a.is_rsu for a in s.agents] == [False, False, True] or s.agents[2].is_rsu or s.agents[1].is_rsu
+    # ground truth merged over members, deduplicated, in the ego frame at t
+    assert sorted(s.gt_ids.tolist()) == [100, 200]
+    g = dict(zip(s.gt_ids.tolist(), s.gt_boxes))
+    np.testing.assert_allclose(g[100][:3], [15, 3, 0.75 - 1.9], atol=1e-6)
+    np.testing.assert_allclose(g[200][:2], [35, -3], atol=1e-6)
+    # own body removed (5 planted body returns), nothing else
+    assert all(len(a.points) <= 495 for a in s.agents)
+    assert not ((np.abs(s.agents[0].points[:, 0] - 0.5) < 1e-6) & (np.abs(s.agents[0].points[:, 1] - 0.2) < 1e-6)).any()
+    # nearest first, capped
+    s2 = _ds(handmade, max_agents=2).sample(scn, 3, 10)
+    assert [a.agent_id for a in s2.agents] == [10, 20]
+    # ego motion: the ego drove 10 m along +x, so the previous frame's origin is at x = -10 now
+    np.testing.assert_allclose((s.ego_motion @ [0, 0, 0, 1])[:3], [-10, 0, 0], atol=1e-9)
+    assert ds.sample(scn, 0, 10).scenario_start
+
+
+def test_gt_range_filter(handmade):
+    ds = _ds(handmade, eval_range=[-20, -10, -3, 20, 10, 1])
+    s = ds.sample(ds.scenarios[0], 3, 10)
+    assert s.gt_ids.tolist() == [100]  # vehicle 200 at x = 35 lies outside
+
+
+def test_async_delay_noise_and_determinism(handmade):
+    ds = _ds(handmade, wild=ASYNC)
+    scn = ds.scenarios[0]
+    s = ds.sample(scn, 4, 10)
+    by = {a.agent_id: a for a in s.agents}
+    assert by[10].delay == 0 and by[20].delay == 2  # (200 + 10) // 100
+    np.testing.assert_allclose(by[20].true_pose[0], 20 + 10 * 2)  # pose from t - 2
+    assert by[20].pose[0] != by[20].true_pose[0]  # noisy
+    assert abs(by[20].pose[0] - by[20].true_pose[0]) < 1.5 and by[20].pose[2] == by[20].true_pose[2]
+    np.testing.assert_array_equal(by[10].pose, by[10].true_pose)  # ego exact
+    np.testing.assert_allclose(dict(zip(s.gt_ids.tolist(), s.gt_boxes))[100][:2], [15, 3], atol=1e-6)  # GT at t
+    # clamped at the scenario start
+    s1 = ds.sample(scn, 1, 10)
+    assert {a.agent_id: a.delay for a in s1.agents}[20] == 1
+    # reproducible, and no global RNG touched
+    np.random.seed(0)
+    before = np.random.get_state()[1].copy()
+    again = _ds(handmade, wild=ASYNC).sample(scn, 4, 10)
+    assert np.array_equal(np.random.get_state()[1], before)
+    np.testing.assert_array_equal({a.agent_id: a.pose for a in again.agents}[20], by[20].pose)
+    # different agents and frames get different draws (no shared offset, unlike OpenCOOD)
+    other = {a.agent_id: a for a in ds.sample(scn, 5, 10).agents}
+    assert other[20].pose[0] - other[20].true_pose[0] != by[20].pose[0] - by[20].true_pose[0]
+    assert other[-1].pose[1] - other[-1].true_pose[1] != other[20].pose[1] - other[20].true_pose[1]
+
+
+def test_message_loss(handmade):
+    lossy = dataclasses.replace(SYNC, message_loss=0.5, seed=1)
+    ds = _ds(handmade, wild=lossy)
+    scn = ds.scenarios[0]
+    kept = [[a.agent_id for a in ds.sample(scn, t, 10).agents] for t in range(6)]
+    assert all(k[0] == 10 for k in kept)  # the ego never drops
+    n = sum(len(k) for k in kept)
+    assert 6 < n < 18  # some, not all, messages lost
+    assert kept == [[a.agent_id for a in _ds(handmade, wild=lossy).sample(scn, t, 10).agents] for t in range(6)]
+    assert ds.stats["dropped_messages"] == 18 - n
+    everything = _ds(handmade, wild=dataclasses.replace(SYNC, message_loss=1.0))
+    assert [a.agent_id for a in everything.sample(scn, 2, 10).agents] == [10]
+
+
+def test_cache_is_used_and_identical(handmade):
+    ds = _ds(handmade)
+    a = ds.sample(ds.scenarios[0], 2, 10)
+    assert prepare_cache(handmade, progress=False) == 24
+    npy = next(handmade.rglob("*.npy"))
+    assert npy.with_suffix(".pcd").is_file() and npy.with_suffix(".json").is_file()
+    b = _ds(handmade).sample(ds.scenarios[0], 2, 10)
+    for x, y in zip(a.agents, b.agents):
+        np.testing.assert_array_equal(x.points, y.points)
+        np.testing.assert_array_equal(x.pose, y.pose)
+    np.testing.assert_allclose(a.gt_boxes, b.gt_boxes)
+    # the cache is really read: corrupt a cached cloud and the loader reports that file
+    np.save(npy, np.zeros((3, 3)))
+    os.utime(npy, (npy.stat().st_mtime + 10,) * 2)
+    scn = ds.scenarios[0]
+    agent, stem = int(npy.parent.name), npy.stem
+    with pytest.raises(DatasetError, match=str(npy.name)):
+        _ds(handmade).sample(scn, scn.stems.index(stem), agent if agent > 0 else 10)
+
+
+def test_broken_layouts_name_the_file(handmade):
+    scn = handmade / "test" / "2021_08_22_21_41_24"
+    (scn / "10" / "000068.pcd").rename(scn / "10" / "x.bak")
+    with pytest.raises(DatasetError, match=r"000068.yaml: frame yaml without its .pcd"):
+        index_split(handmade, "test")
+    (scn / "10" / "x.bak").rename(scn / "10" / "000068.pcd")
+    shutil.copy(scn / "10" / "000068.pcd", scn / "10" / "000099.pcd")
+    with pytest.raises(DatasetError, match=r"000099.pcd: point cloud without its .yaml"):
+        index_split(handmade, "test")
+    shutil.copy(scn / "10" / "000068.yaml", scn / "10" / "000099.yaml")
+    with pytest.raises(DatasetError, match="different frame lists"):
+        index_split(handmade, "test")
+    for f in (scn / "10").glob("000099.*"):
+        f.unlink()
+    meta = yaml.safe_load((scn / "20" / "000070.yaml").read_text())
+    del meta["lidar_pose"]
+    (scn / "20" / "000070.yaml").write_text(yaml.safe_dump(meta))
+    ds = _ds(handmade)
+    with pytest.raises(DatasetError, match=r"20/000070.yaml: missing key 'lidar_pose'"):
+        ds.sample(ds.scenarios[0], 1, 10)
+    (scn / "20" / "000070.yaml").write_text("vehicles: {1: {location: [0, 0]}}\nlidar_pose: [0,0,0,0,0,0]\n")
+    with pytest.raises(DatasetError, match=r"000070.yaml: vehicle 1 'location' must be 3 numbers"):
+        ds.sample(ds.scenarios[0], 1, 10)
+    with pytest.raises(DatasetError, match="no such split"):
+        index_split(handmade, "train")
+
+
+def test_no_neighbour_is_counted(handmade):
+    ds = _ds(handmade, comm_range=5.0)
+    s = ds.sample(ds.scenarios[0], 0, 10)
+    assert len(s.agents) == 1 and ds.stats["no_neighbour"] == 1
+
+
+def test_voxelize_caps_and_coords():
+    pts = np.array([[0.1, 0.1, 0, 1], [0.2, 0.3, 0, 1], [1.1, 0.1, 0, 1], [99, 0, 0, 1]] + [[0.3, 0.3, 0, 0.5]] * 40, np.float32)
+    f, c, n = voxelize(pts, [0, 0, -3, 4, 2, 1], [0.4, 0.4, 4], max_points=32, max_pillars=10)
+    assert f.shape == (2, 32, 4) and c.tolist() == [[0, 0], [0, 2]]  # (iy, ix); x = 99 cropped
+    assert n.tolist() == [32, 1]  # 42 points in the first pillar, capped at 32
+    f2, c2, n2 = voxelize(pts, [0, 0, -3, 4, 2, 1], [0.4, 0.4, 4], max_points=32, max_pillars=1)
+    assert c2.tolist() == [[0, 0]]  # the densest pillar kept
+    assert voxelize(np.zeros((0, 4), np.float32), [0, 0, -3, 4, 2, 1], [0.4, 0.4, 4], 32, 10)[0].shape == (0, 32, 4)
+
+
+def test_collate_contract(handmade):
+    cfg = load_config("tiny", [f"data.root={handmade}", "data.eval_range=[-100, -40, -3, 100, 40, 1]"])
+    base = CoopDataset(cfg.data, ASYNC, "test")
+    stream = StreamDataset(base, cfg)
+    assert [(i[0].name, i[1]) for i in stream.items][:3] == [(base.scenarios[0].name, t) for t in range(3)]
+    frames = [stream[3], stream[4]]
+    b = collate(frames)
+    assert b.record_len.tolist() == [3, 3] and b.pairwise_t.shape == (2, 3, 3, 4, 4)
+    assert b.pillar_coords[:, 0].max() == 5 and b.pillars.shape[1:] == (cfg.data.max_points_per_pillar, 4)
+    assert b.gt_boxes.shape[0] == 2 and b.gt_mask.sum(1).tolist() == [2, 2]
+    assert b.delay[0].tolist() == [0, 2, 2] and b.is_rsu[0].tolist().count(True) == 1
+    # pairwise from the transmitted (noisy) poses: T[i, j] = inv(W_j) W_i
+    p = frames[0].poses
+    np.testing.assert_allclose(b.pairwise_t[0, 1, 0].numpy(), np.linalg.inv(pose_to_matrix(p[0])) @ pose_to_matrix(p[1]), atol=1e-4)
+    assert not b.scenario_start.any() and collate([stream[0]]).scenario_start.all()
+    clips = ClipDataset(base, cfg)
+    steps = collate_clips([clips[0], clips[1]])
+    assert len(steps) == cfg.data.clip_length and steps[0].scenario_start.all() and not steps[1].scenario_start.any()
+    assert steps[0].ego_id == steps[1].ego_id
