@@ -24,7 +24,9 @@ model:
   head: {channels: 32}
 train:
   batch_size: 2
-  epochs: 6
+  epochs: 3
+  # sync-then-async recipe: the last quarter of the steps sees delay and pose noise
+  async_finetune_fraction: 0.25
   warmup_steps: 30
   ckpt_every: 100
   val_max_frames: 40

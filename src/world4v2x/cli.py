@@ -165,7 +165,15 @@ def main(argv=None) -> int:
     from .eval import EvalInputError
     from .io import PCDError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    # key=value overrides may stand anywhere, also after --options
+    if extra:
+        if args.cmd in ("train", "eval") and all("=" in x and not x.startswith("-") for x in extra):
+            target = "config_or_overrides" if args.cmd == "train" else "overrides"
+            setattr(args, target, list(getattr(args, target)) + extra)
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.fn(args) or 0)

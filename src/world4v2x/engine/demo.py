@@ -77,7 +77,7 @@ def _extras_line(r: dict) -> str:
 class _VisCollector:
     """Keeps a few consecutive frames of the first scenario for the figures."""
 
-    def __init__(self, cfg: Config, start: int = 10, count: int = 4):
+    def __init__(self, cfg: Config, start: int = 4, count: int = 4):
         self.cfg, self.start, self.count = cfg, start, count
         self.rows, self.maps, self.scenario = [], None, None
 

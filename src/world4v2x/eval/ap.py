@@ -62,21 +62,32 @@ def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds
     """Greedy matching of one frame.
 
     Returns ``(order, tp)``: ``order`` the detections' indices by descending score (stable), and
-    ``tp`` (len(thresholds), N) bool flags in that order.
+    ``tp`` (len(thresholds), N) bool flags in that order. A detection takes the remaining GT box of
+    highest IoU (ties: the lower GT index) and is a TP when that IoU >= the threshold.
     """
     order = np.argsort(-scores, kind="stable")
     tp = np.zeros((len(thresholds), len(pred)), dtype=bool)
     if len(pred) == 0 or len(gt) == 0:
         return order, tp
     iou = bev_iou(pred[order], gt)
+    low = min(thresholds)
+    # only pairs that can ever match are visited: per detection its GT candidates by descending IoU
+    di, gj = np.nonzero(iou >= low) if low > 0 else np.nonzero(np.ones_like(iou, dtype=bool))
+    vals = iou[di, gj]
+    srt = np.lexsort((gj, -vals, di))
+    di, gj, vals = di[srt].tolist(), gj[srt].tolist(), vals[srt].tolist()
+    cands: dict = {}
+    for d, j, v in zip(di, gj, vals):
+        cands.setdefault(d, []).append((j, v))
     for k, thr in enumerate(thresholds):
-        used = np.zeros(len(gt), dtype=bool)
-        for d in range(len(order)):
-            cand = np.where(used, -1.0, iou[d])
-            j = int(np.argmax(cand))
-            if cand[j] >= thr:
-                used[j] = True
-                tp[k, d] = True
+        used = set()
+        for d, lst in cands.items():
+            for j, v in lst:
+                if j not in used:
+                    if v >= thr:
+                        used.add(j)
+                        tp[k, d] = True
+                    break
     return order, tp
 
 

@@ -8,6 +8,7 @@ is the frame-wise max-fusion baseline; ``mode: single`` uses the ego's own map o
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import torch
@@ -23,6 +24,34 @@ from .heads import BEVGrid, CenterPointHead
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
 from .refine import ConditionalDenoiser, DDIMScheduler
+
+
+class StageTimer:
+    """Per-stage wall time, off by default (``enabled = True`` in benchmarks). On a GPU it
+    synchronises around each stage so the figures are the stage's own."""
+
+    def __init__(self):
+        self.enabled = False
+        self.times: dict = {}
+        self._name = None
+
+    def __call__(self, name: str):
+        self._name = name
+        return self
+
+    def __enter__(self):
+        if self.enabled:
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            self.times.setdefault(self._name, []).append(1000.0 * (time.perf_counter() - self._t0))
+        return False
 
 
 @dataclass
@@ -90,6 +119,7 @@ class World4V2X(nn.Module):
             self.scheduler, self.denoiser = None, None
         self.head = CenterPointHead(in_channels=ch, channels=m.head.channels)
         self._state: WorldState | None = None
+        self.timer = StageTimer()
 
     # ------------------------------------------------------------------------------------------
     def forward(self, batch: CoopBatch, state: WorldState | None = None) -> ModelOutput:
@@ -97,26 +127,33 @@ class World4V2X(nn.Module):
             batch = ego_only(batch)
         rows = int(batch.record_len.sum())
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
-        x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows)
+        with self.timer("encoder"):
+            x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows)
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
-        x, m, _ = self.som(x)
+        with self.timer("som"):
+            x, m, _ = self.som(x)
         # 3. communication: warp X_j and M_j into the ego frame with T(j -> ego)
-        xw, mw, valid = self.communicate(x, m, batch)
+        with self.timer("communication"):
+            xw, mw, valid = self.communicate(x, m, batch)
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
-        x_hat = self.fusion(xw, valid, batch.record_len)
-        m_hat = self._max_mask(mw, valid, batch.record_len)
-        u_hat = 1.0 - m_hat
+        with self.timer("fusion"):
+            x_hat = self.fusion(xw, valid, batch.record_len)
+            m_hat = self._max_mask(mw, valid, batch.record_len)
+            u_hat = 1.0 - m_hat
         # 5. TCE: warp H(t-1), F(t-1) by the ego motion; h = Phi(H, X^, F); H(t) = ConvGRU(H, h)
-        state = self._prepare_state(state, batch, x_hat)
-        if self.tce is not None:
-            belief, hidden = self.tce(state.hidden, x_hat, state.recon)
-        else:
-            belief, hidden = None, state.hidden
+        with self.timer("tce"):
+            state = self._prepare_state(state, batch, x_hat)
+            if self.tce is not None:
+                belief, hidden = self.tce(state.hidden, x_hat, state.recon)
+            else:
+                belief, hidden = None, state.hidden
         # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
-        cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
-        f = self.refine(x_hat, cond, m_hat, u_hat, batch.seeds) if self.denoiser is not None else x_hat
+        with self.timer("cdr"):
+            cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
+            f = self.refine(x_hat, cond, m_hat, u_hat, batch.seeds) if self.denoiser is not None else x_hat
         # 7. CenterPoint head on F(t)
-        maps = self.head(f)
+        with self.timer("head"):
+            maps = self.head(f)
         new_state = WorldState(hidden, f, state.keys)
         return ModelOutput(maps, x_hat, m_hat, belief, f, self._bytes(batch, x), new_state)
 

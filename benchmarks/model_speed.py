@@ -1,0 +1,144 @@
+"""Per-stage latency, peak memory and parameters of World4V2X, its ablations and the baselines.
+
+    python benchmarks/model_speed.py --preset opv2v --json bench_out/model_opv2v.json
+    python benchmarks/model_speed.py --preset demo --json bench_out/model_demo.json
+    python benchmarks/model_speed.py --preset opv2v --device cuda --json bench_out/model_opv2v_gpu.json
+
+Each variant runs in its own process (so peak RSS is its own), streaming consecutive synthetic
+frames (memory carried) under ``torch.no_grad``: (a) ``opv2v``: the full OPV2V grid 704 x 200 with
+OpenCOOD's reference backbone, 5 agents with about 16k pillars each; (b) ``demo``: the demo preset,
+3 agents. Prints a table and writes JSON: one object per variant with total_ms (median per
+frame), peak_rss_mb, params and stages_ms (medians).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+VARIANTS = {
+    "world4v2x": [],
+    "no_som": ["model.som.enabled=false"],
+    "no_tce": ["model.tce.enabled=false"],
+    "no_cdr": ["model.cdr.enabled=false"],
+    "framewise": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"],
+    "single": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false", "model.mode=single"],
+}
+PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
+
+
+def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
+    """A cooperative frame with ``pillars`` occupied pillars per agent (random cells and points)."""
+    import numpy as np
+    import torch
+
+    from world4v2x.data.batch import FrameInput, collate
+
+    rng = np.random.default_rng(frame)
+    nx, ny, _ = cfg.grid_size
+    r, v = cfg.data.lidar_range, cfg.data.voxel_size
+    t = cfg.data.max_points_per_pillar
+    per = []
+    for _ in range(agents):
+        cells = rng.choice(nx * ny, size=min(pillars, nx * ny), replace=False)
+        coords = np.stack([cells // nx, cells % nx], axis=1)
+        counts = rng.integers(1, t + 1, len(cells))
+        feats = np.zeros((len(cells), t, 4), np.float32)
+        for k in range(t):
+            m = counts > k
+            feats[m, k, 0] = r[0] + (coords[m, 1] + rng.random(m.sum())) * v[0]
+            feats[m, k, 1] = r[1] + (coords[m, 0] + rng.random(m.sum())) * v[1]
+            feats[m, k, 2] = rng.uniform(-2, 0.5, m.sum())
+            feats[m, k, 3] = rng.random(m.sum())
+        per.append((feats, coords.astype(np.int64), counts.astype(np.int64)))
+    poses = np.array([[frame * 1.0 + 15 * i, 4.0 * i, 1.9, 0, 5.0 * i, 0] for i in range(agents)])
+    motion = np.eye(4)
+    motion[0, 3] = -1.0
+    fi = FrameInput(per, poses, motion, np.zeros(agents, np.int64), np.zeros(agents, bool), np.zeros((0, 7), np.float32),
+                    np.zeros(0, np.int64), "bench", frame, 1, frame == 0, frame, list(range(agents)))
+    return collate([fi]).to(device)
+
+
+def child(preset: str, variant: str, device: str, reps: int, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    from world4v2x.config import load_config
+    from world4v2x.models import build_model
+
+    cfg_name, agents, pillars = PRESETS[preset]
+    cfg = load_config(cfg_name, VARIANTS[variant])
+    dev = torch.device(device)
+    model = build_model(cfg).to(dev).eval()
+    frames = [synthetic_batch(cfg, agents, pillars, f, dev) for f in range(reps + 1)]
+    model.reset()
+    model.timer.enabled = True
+    totals = []
+    with torch.no_grad():
+        for i, b in enumerate(frames):
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            model.step(b)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            if i > 0:  # the first frame warms up
+                totals.append(1000.0 * (time.perf_counter() - t0))
+    stages = {k: statistics.median(v[1:]) for k, v in model.timer.times.items()}
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out = {"total_ms": statistics.median(totals), "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()),
+           "stages_ms": stages, "frames": len(totals), "agents": agents, "pillars_per_agent": pillars,
+           "grid": list(cfg.grid_size[:2]), "bev": list(cfg.bev_shape), "cdr_steps": cfg.model.cdr.steps,
+           "device": device, "threads": threads}
+    if dev.type == "cuda":
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        out["fps"] = 1000.0 / out["total_ms"]
+        out["gpu"] = torch.cuda.get_device_name()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=list(PRESETS), default="demo")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--reps", type=int, default=None, help="timed frames (default 3 for opv2v, 10 for demo)")
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    reps = a.reps or (3 if a.preset == "opv2v" else 10)
+    if a.child:
+        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads)))
+        return 0
+    res = {}
+    for v in a.variants.split(","):
+        r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
+                            "--threads", str(a.threads), "--child", v], capture_output=True, text=True,
+                           env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
+        if r.returncode != 0:
+            print(r.stderr, file=sys.stderr)
+            return 1
+        res[v] = json.loads(r.stdout.strip().splitlines()[-1])
+    stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=["encoder", "som", "communication", "fusion", "tce", "cdr", "head"].index)
+    print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
+    print(f"| variant | total ms | peak RSS MB | params | " + " | ".join(stages) + " |")
+    print("|---" * (4 + len(stages)) + "|")
+    for v, r in res.items():
+        print(f"| {v} | {r['total_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.2f} M | "
+              + " | ".join(f"{r['stages_ms'].get(s, 0):.0f}" for s in stages) + " |")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from world4v2x.config import load_config
+from world4v2x.engine.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
+from world4v2x.engine.train import get_lr, train
+from world4v2x.models import build_model
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cfg(root, *extra):
+    return load_config("tiny", [f"data.root={root}", "train.max_steps=4", "train.warmup_steps=1", *extra])
+
+
+def test_lr_schedule():
+    c = load_config("demo", ["train.warmup_steps=10", "train.lr=0.001"])
+    assert get_lr(0, 100, c) == pytest.approx(1e-4) and get_lr(9, 100, c) == pytest.approx(1e-3)
+    assert get_lr(10, 100, c) == pytest.approx(1e-3) and get_lr(100, 100, c) == pytest.approx(5e-5)
+
+
+def test_resume_is_exact(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data)
+    train(cfg, tmp_path / "a", progress=False, max_steps=2, validate=False)
+    assert load_checkpoint(tmp_path / "a" / "latest.pt")["step"] == 2
+    train(cfg, tmp_path / "a", resume=str(tmp_path / "a"), progress=False, validate=False)
+    train(cfg, tmp_path / "b", progress=False, validate=False)
+    a = load_checkpoint(tmp_path / "a" / "latest.pt")
+    b = load_checkpoint(tmp_path / "b" / "latest.pt")
+    assert a["step"] == b["step"] == 4
+    for k in b["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], atol=0, rtol=0, msg=k)
+    assert (tmp_path / "a" / "config.yaml").is_file() and any((tmp_path / "a" / "tb").iterdir())
+
+
+def test_interrupted_checkpoint_write_keeps_previous(tiny_data, tmp_path, monkeypatch):
+    cfg = _cfg(tiny_data)
+    model = build_model(cfg)
+    path = tmp_path / "latest.pt"
+    save_checkpoint(path, model=model, cfg=cfg, step=1)
+
+    def broken(obj, f, *a, **k):
+        Path(f).write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(OSError):
+        save_checkpoint(path, model=model, cfg=cfg, step=2)
+    monkeypatch.undo()
+    assert load_checkpoint(path)["step"] == 1
+
+
+def test_mismatched_checkpoint_is_a_clear_error(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data)
+    save_checkpoint(tmp_path / "c.pt", model=build_model(cfg), cfg=cfg)
+    other = build_model(_cfg(tiny_data, "model.tce.enabled=false", "model.head.channels=4"))
+    with pytest.raises(CheckpointError) as e:
+        load_model_state(other, load_checkpoint(tmp_path / "c.pt"))
+    msg = str(e.value)
+    assert "c.pt" in msg and "unexpected" in msg and "tce." in msg and "shape mismatch" in msg
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def _cli(*args, env=None, cwd=None):
+    e = dict(os.environ, OMP_NUM_THREADS="1", **(env or {}))
+    return subprocess.run([sys.executable, "-m", "world4v2x.cli", "-q", *args], capture_output=True, text=True, env=e,
+                          cwd=cwd or REPO, timeout=600)
+
+
+def test_train_and_eval_end_to_end(tiny_data, tmp_path):
+    run = tmp_path / "run"
+    r = _cli("train", "tiny", "--out", str(run), f"data.root={tiny_data}", "train.max_steps=3")
+    assert r.returncode == 0, r.stderr
+    assert (run / "latest.pt").is_file() and (run / "best.pt").is_file()
+    r = _cli("eval", str(run), "--data", str(tiny_data), "--out", str(tmp_path / "ev"), "--save-vis")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert set(res) == {"sync", "async"}
+    a = res["async"]
+    assert a["setting"]["delay_frames"] == 2 and a["eval_range"] == load_config("tiny").data.eval_range
+    assert set(a["ap"]["0.7"]) == {"local", "global"} and a["num_gt"] > 0
+    assert a["frames"] == 6 and "flip_rate" in a["stability"] and a["communication"]["mean_mb_per_frame"] > 0
+    assert (tmp_path / "ev" / "results.md").read_text().count("| tiny |") == 1
+    assert list((tmp_path / "ev").glob("*_detections.png"))
+    bad = _cli("eval", str(tmp_path / "nowhere"), "--data", str(tiny_data))
+    assert bad.returncode == 2 and "nowhere" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_ddp_gloo_two_processes(tiny_data, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "world4v2x.cli", "-q",
+           "train", "tiny", "--out", str(run), f"data.root={tiny_data}", "train.max_steps=2", "train.batch_size=1"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=600, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert load_checkpoint(run / "latest.pt")["step"] == 2
+
+
+def test_streaming_detector_python_use(tiny_data, tmp_path):
+    from world4v2x.api import StreamingDetector
+    from world4v2x.data import CoopDataset
+
+    cfg = _cfg(tiny_data)
+    save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
+    det = StreamingDetector(tmp_path / "m.pt", device="cpu")
+    ds = CoopDataset(cfg.data, cfg.wild, "test")
+    scn = ds.scenarios[0]
+    det.reset()
+    seq = [det.detect(ds.sample(scn, t, ds.test_ego(scn))) for t in range(3)]
+    assert all(b.shape[1] == 7 and len(b) == len(s) for b, s in seq)
+    # the same frames given as plain arrays give the same boxes
+    det.reset()
+    for t in range(3):
+        s = ds.sample(scn, t, ds.test_ego(scn))
+        boxes, scores = det.detect_arrays([a.points for a in s.agents], [a.pose for a in s.agents],
+                                          [a.is_rsu for a in s.agents], scene=scn.name)
+        np.testing.assert_allclose(boxes, seq[t][0], atol=1e-5)
+        np.testing.assert_allclose(scores, seq[t][1], atol=1e-6)

@@ -1,0 +1,136 @@
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from world4v2x.eval import EvalInputError, evaluate, message_bytes, postprocess, rotated_nms, summarize_comm, temporal_stability, voc_ap
+from world4v2x.geometry import boxes_to_bev_corners
+
+
+def box(x, y=0.0, l=4.0, w=2.0, yaw=0.0):
+    return [x, y, 0.0, l, w, 1.5, yaw]
+
+
+def frame(pred, scores, gt, **kw):
+    return {"pred_boxes": np.array(pred, float).reshape(-1, 7), "pred_scores": np.array(scores, float),
+            "gt_boxes": np.array(gt, float).reshape(-1, 7), **kw}
+
+
+def test_voc_ap_by_hand():
+    # TP FP TP, 2 GT: recall .5 .5 1, precision 1 .5 .667 -> envelope 1, .667, .667 -> AP = .5*1 + .5*.667
+    assert voc_ap(np.array([1, 0, 1]), 2) == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert voc_ap(np.array([0, 1]), 1) == pytest.approx(0.5)
+    assert voc_ap(np.array([1]), 4) == pytest.approx(0.25)
+    assert voc_ap(np.zeros(0), 3) == 0.0
+
+
+def test_local_and_global_orders_differ_exactly():
+    # frame 0: a confident FP (0.9) and a weak TP (0.3); frame 1: a strong TP (0.8); 2 GT in all
+    frames = [
+        frame([box(50), box(0)], [0.9, 0.3], [box(0)]),
+        frame([box(10)], [0.8], [box(10)]),
+    ]
+    r = evaluate(frames)
+    # local (frame by frame): FP .9, TP .3, TP .8; global: FP .9, TP .8, TP .3 -> the same flags
+    #   recall 0, .5, 1; precision 0, .5, .667 -> AP = .5*.667 + .5*.667 in both orders
+    assert r["ap"]["0.5"]["local"] == pytest.approx(2 / 3) == r["ap"]["0.5"]["global"]
+    frames2 = [
+        frame([box(0)], [0.3], [box(0)]),
+        frame([box(50), box(10)], [0.9, 0.8], [box(10)]),
+    ]
+    r2 = evaluate(frames2)
+    # local: TP .3, FP .9, TP .8 -> recall .5 .5 1, precision 1 .5 .667 -> AP = .5 + .5*.667 = .8333
+    # global: FP .9, TP .8, TP .3 -> recall 0 .5 1, precision 0 .5 .667 -> AP = .5*.667 + .5*.667 = .6667
+    assert r2["ap"]["0.5"]["local"] == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert r2["ap"]["0.5"]["global"] == pytest.approx(2 / 3)
+    assert r2["num_gt"] == 2 and r2["num_pred"] == 3
+    assert set(r2["ap"]) == {"0.3", "0.5", "0.7"}
+
+
+def test_thresholds_ties_and_frames_without_detections():
+    gt = [box(0)]
+    shifted = box(0.8)  # IoU with gt = (3.2*2)/(8+8-6.4) = 0.6667
+    frames = [frame([shifted], [0.5], gt), frame([], [], [box(20)]), frame([box(0), box(0)], [0.7, 0.7], gt)]
+    r = evaluate(frames)
+    # 3 GT (the empty frame counts). IoU 0.5: flags local [TP .5] [] [TP .7, FP .7 (GT used up)]
+    # local: TP, TP, FP -> recall 1/3, 2/3, 2/3; precision 1, 1, .667 -> AP = 2/3
+    assert r["ap"]["0.5"]["local"] == pytest.approx(2 / 3)
+    # global (stable ties): .7 TP, .7 FP, .5 TP -> recall 1/3 1/3 2/3, prec 1 .5 .667 -> 1/3*1 + 1/3*.667
+    assert r["ap"]["0.5"]["global"] == pytest.approx(1 / 3 + 1 / 3 * 2 / 3)
+    # IoU 0.7: the shifted box is an FP: local FP, TP, FP -> recall 0 1/3 1/3; prec 0 .5 .333 -> 1/6
+    assert r["ap"]["0.7"]["local"] == pytest.approx(1 / 6)
+
+
+def test_inputs_not_mutated_and_bad_input():
+    f = frame([box(0), box(5)], [0.2, 0.9], [box(0)])
+    copy = {k: v.copy() for k, v in f.items()}
+    evaluate([f])
+    for k in f:
+        np.testing.assert_array_equal(f[k], copy[k])
+    with pytest.raises(EvalInputError, match="empty"):
+        evaluate([])
+    with pytest.raises(EvalInputError, match="frame 0.*NaN"):
+        evaluate([frame([[np.nan] * 7], [0.5], [])])
+    with pytest.raises(EvalInputError, match="frame 1.*zero or negative size"):
+        evaluate([f, frame([box(0, l=0)], [0.5], [])])
+    with pytest.raises(EvalInputError, match="2 pred_boxes but 1 pred_scores"):
+        evaluate([frame([box(0), box(1)], [0.5], [])])
+    with pytest.raises(EvalInputError, match="missing 'gt_boxes'"):
+        evaluate([{"pred_boxes": [], "pred_scores": []}])
+
+
+def _shapely_nms(boxes, scores, thr):
+    polys = [Polygon(c) for c in boxes_to_bev_corners(boxes)]
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    for i in order:
+        if all(polys[i].intersection(polys[j]).area / polys[i].union(polys[j]).area <= thr for j in keep):
+            keep.append(i)
+    return np.array(keep)
+
+
+def test_nms_matches_shapely_reference():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        n = 80
+        b = np.c_[rng.uniform(-10, 10, (n, 2)), np.zeros(n), rng.uniform(2, 5, n), rng.uniform(1.5, 2.5, n), np.full(n, 1.5),
+                  rng.uniform(-np.pi, np.pi, n)]
+        s = rng.uniform(0, 1, n)
+        got = rotated_nms(b, s, 0.15)
+        np.testing.assert_array_equal(got, _shapely_nms(b, s, 0.15))
+        assert 5 < len(got) < n
+
+
+def test_postprocess_filters():
+    b = np.array([box(0), box(0.2), box(10, l=7.0), [20, 0, 3.5, 4, 2, 1.5, 0], box(30), box(49.5)])
+    s = np.array([0.9, 0.8, 0.9, 0.9, 0.1, 0.9])
+    kb, ks = postprocess(b, s, score_threshold=0.2, nms_iou=0.15, nms_pre=1000, max_detections=100, max_box_size=6.0,
+                         eval_range=[-50, -25, -3, 50, 25, 1])
+    # box(0.2) suppressed by NMS, 7 m box dropped, z = 3.5 dropped, score 0.1 dropped, x = 49.5 sticks out
+    np.testing.assert_allclose(kb, b[[0]])
+    assert ks.tolist() == [0.9]
+
+
+def test_temporal_stability_scripted():
+    g = [box(0)]
+    seq = [
+        frame([box(0)], [0.9], g, gt_ids=[7], scenario="a", frame=0),
+        frame([], [], g, gt_ids=[7], scenario="a", frame=1),  # missed: flip
+        frame([box(0.3)], [0.9], g, gt_ids=[7], scenario="a", frame=2),  # detected again: flip
+        frame([box(0.1)], [0.9], g, gt_ids=[7], scenario="a", frame=3),  # stays: jitter |0.1 - 0.3| = 0.2
+        frame([box(0)], [0.9], g, gt_ids=[7], scenario="b", frame=0),  # new scenario: no pair
+    ]
+    r = temporal_stability(seq)
+    assert r["pairs"] == 3 and r["flips"] == 2
+    assert r["flip_rate"] == pytest.approx(2 / 3) and r["centre_jitter_m"] == pytest.approx(0.2)
+
+
+def test_communication_volume():
+    import torch
+
+    assert message_bytes((64, 32, 64), torch.float32) == 64 * 32 * 64 * 4
+    assert message_bytes((64, 32, 64), torch.float16) == 64 * 32 * 64 * 2
+    mask = torch.zeros(32, 64)
+    mask[:4] = 1
+    assert message_bytes((64, 32, 64), torch.float32, mask) == 4 * 64 * 64 * 4 + 32 * 64 // 8
+    s = summarize_comm([2**20, 2**20 * 3])
+    assert s["mean_mb_per_frame"] == pytest.approx(2.0) and s["log2_bytes"] == pytest.approx(21.0)

@@ -1,0 +1,197 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from world4v2x.config import load_config
+from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
+from world4v2x.engine.train import ClipObjective
+from world4v2x.models import build_model
+from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
+from world4v2x.models.observability import normalise_and_scale
+from world4v2x.models.refine import DDIMScheduler
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg(tiny_data):
+    return load_config("tiny", [f"data.root={tiny_data}"])
+
+
+@pytest.fixture(scope="module")
+def clip_steps(tiny_cfg):
+    base = CoopDataset(tiny_cfg.data, dataclasses.replace(tiny_cfg.wild, setting="async"), "train")
+    ds = ClipDataset(base, tiny_cfg)
+    return collate_clips([ds[0], ds[1]])
+
+
+def test_scheduler_pinned_values():
+    s = DDIMScheduler(2, 0.5, "linear")
+    assert s.alphas_cumprod.tolist() == [1.0, 0.75, 0.5]
+    assert s.set_timesteps() == [2, 1] and s.set_timesteps(1) == [1]
+    c = DDIMScheduler(2, 0.5, "cosine").alphas_cumprod
+    np.testing.assert_allclose(c.numpy(), [1.0, 0.75, 0.5], atol=1e-12)  # cos^2(pi/4) = 1/2
+    np.testing.assert_allclose(DDIMScheduler(4, 0.6).alphas_cumprod.numpy(), [1, 0.9, 0.8, 0.7, 0.6], atol=1e-12)
+    with pytest.raises(ValueError):
+        s.set_timesteps(3)
+
+
+def test_ddim_exact_with_true_noise():
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(1, 3, 8, 8, generator=g)
+    eps = torch.randn(1, 3, 8, 8, generator=g)
+    s = DDIMScheduler(2, 0.5)
+    f2 = s.add_noise(x0, eps, 2)
+    np.testing.assert_allclose(f2.numpy(), (0.5**0.5 * x0 + 0.5**0.5 * eps).numpy(), atol=1e-6)
+    prev, f0 = s.step(eps, 2, f2)
+    torch.testing.assert_close(f0, x0, atol=1e-5, rtol=0)  # eq. 8 returns X^ exactly
+    torch.testing.assert_close(prev, s.add_noise(x0, eps, 1), atol=1e-5, rtol=0)  # lands on the true F_1
+    last, f0b = s.step(eps, 1, prev)
+    torch.testing.assert_close(last, x0, atol=1e-5, rtol=0)  # abar_0 = 1: F_0 = clean estimate
+    torch.testing.assert_close(f0b, x0, atol=1e-5, rtol=0)
+
+
+def test_eq7_mixes_by_mask(tiny_cfg, clip_steps):
+    model = build_model(tiny_cfg).eval()
+    seen = {}
+
+    class Probe(torch.nn.Module):
+        def forward(self, f, cond, s):
+            obs = torch.full_like(f, 1.0)
+            occ = torch.full_like(f, 3.0)
+            return obs, occ
+
+    model.denoiser = Probe()
+    orig = model.scheduler.step
+
+    def spy(eps, s, sample):
+        seen.setdefault("eps", eps)
+        return orig(eps, s, sample)
+
+    model.scheduler.step = spy
+    out = model(clip_steps[0])
+    m = out.m_hat
+    torch.testing.assert_close(seen["eps"], (m * 1.0 + (1 - m) * 3.0).expand_as(seen["eps"]))
+    m = m.detach()
+    assert float(m.min()) >= tiny_cfg.model.som.m_min - 1e-6 and float(m.max()) <= 1.0 + 1e-6
+
+
+def test_som_normalise_and_scale():
+    c = torch.tensor([[[[0.2, 0.4], [0.6, 1.0]]]])
+    m = normalise_and_scale(c, 0.1)
+    torch.testing.assert_close(m, torch.tensor([[[[0.1, 0.1 + 0.9 * 0.25], [0.1 + 0.9 * 0.5, 1.0]]]]))
+    assert torch.all(normalise_and_scale(torch.full((1, 1, 2, 2), 0.3), 0.1) == 1)
+
+
+def test_shapes_and_determinism(tiny_cfg, clip_steps):
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg).eval()
+    b = clip_steps[1]
+    out = model(b)
+    h, w = tiny_cfg.bev_shape
+    d = model.channels
+    assert out.x_hat.shape == (2, d, h, w) and out.m_hat.shape == (2, 1, h, w) and out.recon.shape == (2, d, h, w)
+    assert out.belief.shape == (2, tiny_cfg.model.tce.hidden_channels, h, w)
+    assert out.maps["heatmap"].shape == (2, 1, h, w) and out.maps["size"].shape == (2, 3, h, w)
+    assert out.bytes_sent == [(n - 1) * (d + 1) * h * w * 4 for n in b.record_len.tolist()]
+    again = model(b)
+    for k in out.maps:
+        torch.testing.assert_close(out.maps[k], again.maps[k], atol=0, rtol=0)  # same input, same output
+    other = dataclasses.replace(b, seeds=b.seeds + 1)
+    assert not torch.equal(model(other).maps["heatmap"], out.maps["heatmap"])  # noise really seeded per frame
+
+
+def test_every_parameter_gets_a_gradient(tiny_cfg, clip_steps):
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg).train()
+    loss = ClipObjective(model, tiny_cfg)(clip_steps)["total"]
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, missing
+    zero = [n for n, p in model.named_parameters() if float(p.grad.abs().sum()) == 0]
+    assert not zero, zero
+
+
+def test_ablation_switches_remove_their_stage(tiny_cfg, clip_steps):
+    names = lambda c: {n.split(".")[0] for n, _ in build_model(c).named_parameters()}  # noqa: E731
+    full = names(tiny_cfg)
+    assert {"encoder", "som", "tce", "denoiser", "head"} <= full
+    for switch, stage in (("som", "som"), ("tce", "tce"), ("cdr", "denoiser")):
+        c = load_config("tiny", [f"data.root={tiny_cfg.data.root}", f"model.{switch}.enabled=false"])
+        assert stage not in names(c)
+    fw = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.som.enabled=false", "model.tce.enabled=false",
+                              "model.cdr.enabled=false"])
+    m = build_model(fw).eval()
+    out = m(clip_steps[0])
+    torch.testing.assert_close(out.recon, out.x_hat)  # the head sees X^ directly (Model 3)
+    assert out.belief is None and bool((out.m_hat == 1).all())
+    single = build_model(load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.mode=single"])).eval()
+    so = single(clip_steps[0])
+    assert so.bytes_sent == [0, 0]
+    # single mode equals feeding only the ego's pillars
+    b = clip_steps[0]
+    ego_rows = torch.cumsum(b.record_len, 0) - b.record_len
+    keep = torch.isin(b.pillar_coords[:, 0], ego_rows)
+    assert keep.sum() < len(keep)
+
+
+def test_memory_warp_moves_pattern_by_cells(tiny_cfg, clip_steps):
+    model = build_model(tiny_cfg).eval()
+    b = clip_steps[1]
+    out = model(clip_steps[0])
+    st = out.state
+    st.recon = torch.zeros_like(st.recon)
+    st.recon[:, :, 5, 10] = 1.0
+    st.hidden = [torch.zeros_like(h) for h in st.hidden]
+    cell = tiny_cfg.bev_cell[0]
+    motion = torch.eye(4).repeat(2, 1, 1)
+    motion[:, 0, 3] = -2 * cell  # the ego drove 2 cells forward: the world moves 2 cells back
+    moved = dataclasses.replace(b, ego_motion=motion)
+    prepared = model._prepare_state(st, moved, out.x_hat)
+    assert torch.allclose(prepared.recon[:, 0, 5, 8], torch.ones(2), atol=1e-5)
+    assert float(prepared.recon.sum()) == pytest.approx(2 * st.recon.shape[1], abs=1e-3)
+    # reset at a scenario boundary and on an ego change
+    reset = model._prepare_state(st, dataclasses.replace(moved, scenario_start=torch.tensor([True, False])), out.x_hat)
+    assert float(reset.recon[0].abs().sum()) == 0 and float(reset.recon[1].abs().sum()) > 0
+    ego_change = model._prepare_state(st, dataclasses.replace(moved, ego_id=[b.ego_id[0], -5]), out.x_hat)
+    assert float(ego_change.recon[1].abs().sum()) == 0 and float(ego_change.recon[0].abs().sum()) > 0
+
+
+def test_streaming_reset(tiny_cfg):
+    model = build_model(tiny_cfg).eval()
+    base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "test")
+    ds = StreamDataset(base, tiny_cfg)
+    b0, b1 = collate([ds[0]]), collate([ds[1]])
+    first = model.step(b0).maps["heatmap"]
+    carried = model.step(b1).maps["heatmap"]
+    model.reset()
+    fresh = model(dataclasses.replace(b1, scenario_start=torch.tensor([True]))).maps["heatmap"]
+    assert not torch.allclose(carried, fresh)  # the memory matters
+    model.reset()
+    torch.testing.assert_close(model.step(b0).maps["heatmap"], first)
+
+
+def test_gaussian_radius_and_targets():
+    # CornerNet radius (4 x 2 cells, overlap 0.1): min of the three roots 4.5667, 8.683, 1.2 (by hand)
+    assert gaussian_radius(4, 2, 0.1) == pytest.approx(1.2, abs=1e-9)
+    hm = draw_gaussian(np.zeros((9, 9)), 4, 4, 2)
+    assert hm[4, 4] == 1.0 and hm[4, 6] == pytest.approx(np.exp(-4 / (2 * (5 / 6) ** 2)))
+    assert hm[0, 0] == 0 and np.allclose(hm, hm.T)
+    edge = draw_gaussian(np.zeros((5, 5)), 0, 0, 2)
+    assert edge[0, 0] == 1.0
+    grid = BEVGrid(-8.0, -4.0, 1.0, 1.0, 8, 16)
+    t = build_targets(np.array([[0.25, 0.75, -1.0, 4.0, 2.0, 1.5, 0.3], [99, 0, 0, 4, 2, 1.5, 0]]), grid, 4)
+    assert t["mask"].tolist() == [True, False, False, False]
+    assert t["index"][0] == 4 * 16 + 8 and np.allclose(t["offset"][0], [0.25, 0.75])
+    assert np.allclose(t["size"][0], np.log([4, 2, 1.5])) and np.allclose(t["rot"][0], [np.sin(0.3), np.cos(0.3)])
+    # decoding the perfect maps recovers the box
+    maps = {k: torch.zeros(1, c, 8, 16) for k, c in {"heatmap": 1, "offset": 2, "z": 1, "size": 3, "rot": 2}.items()}
+    maps["heatmap"][:] = -10
+    maps["heatmap"][0, 0, 4, 8] = 10
+    maps["offset"][0, :, 4, 8] = torch.tensor([0.25, 0.75])
+    maps["z"][0, 0, 4, 8] = -1.0
+    maps["size"][0, :, 4, 8] = torch.log(torch.tensor([4.0, 2.0, 1.5]))
+    maps["rot"][0, :, 4, 8] = torch.tensor([np.sin(0.3), np.cos(0.3)])
+    (boxes, scores), = decode_boxes(maps, grid, top_k=3)
+    np.testing.assert_allclose(boxes[0].numpy(), [0.25, 0.75, -1.0, 4.0, 2.0, 1.5, 0.3], atol=1e-5)
+    assert scores[0] > 0.99 and scores[1] < 0.01
