@@ -11,11 +11,13 @@ the exact dataset layout, then measures (1) ASCII and binary PCD parsing in poin
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json  # noqa: E402
 
 import numpy as np
 import yaml
@@ -91,9 +93,7 @@ def main() -> int:
     print(f"| binary PCD parse | {bin_pps / 1e6:.1f} M points/s |")
     print(f"| 5-agent sample + voxelise, from ASCII PCD | {ascii_sps:.2f} samples/s |")
     print(f"| 5-agent sample + voxelise, from the cache | {cache_sps:.2f} samples/s |")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=2))
+    write_json(a.json, res)
     return 0
 
 

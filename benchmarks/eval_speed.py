@@ -11,10 +11,12 @@ same process, and both are reported per frame.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json  # noqa: E402
 
 import numpy as np
 
@@ -103,9 +105,7 @@ def main() -> int:
     print(f"| shapely loops (OpenCOOD's method) | {out['shapely_ms_per_frame']:.1f} | "
           f"~{out['shapely_ms_per_frame'] * a.frames / 1000:.0f} s (from {len(sub)} frames) |")
     print(f"speed-up {out['speedup']:.1f}x; AP agreement on the shared frames: max |diff| = {agree:.2e}")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(out, indent=2))
+    write_json(a.json, out)
     return 0
 
 

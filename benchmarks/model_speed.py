@@ -23,6 +23,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json  # noqa: E402
+
 VARIANTS = {
     "world4v2x": [],
     "no_som": ["model.som.enabled=false"],
@@ -37,7 +40,6 @@ PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
     """A cooperative frame with ``pillars`` occupied pillars per agent (random cells and points)."""
     import numpy as np
-    import torch
 
     from world4v2x.data.batch import FrameInput, collate
 
@@ -129,14 +131,12 @@ def main() -> int:
         res[v] = json.loads(r.stdout.strip().splitlines()[-1])
     stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=["encoder", "som", "communication", "fusion", "tce", "cdr", "head"].index)
     print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
-    print(f"| variant | total ms | peak RSS MB | params | " + " | ".join(stages) + " |")
+    print("| variant | total ms | peak RSS MB | params | " + " | ".join(stages) + " |")
     print("|---" * (4 + len(stages)) + "|")
     for v, r in res.items():
         print(f"| {v} | {r['total_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.2f} M | "
               + " | ".join(f"{r['stages_ms'].get(s, 0):.0f}" for s in stages) + " |")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=2))
+    write_json(a.json, res)
     return 0
 
 

@@ -6,11 +6,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json  # noqa: E402
 
 import numpy as np
 
@@ -49,9 +51,7 @@ def main() -> int:
     for n, r in res.items():
         print(f"| {n} | {r['channels']} | {r['agents']} | {r['points_per_agent_frame']:.0f} | {r['agent_frames_per_s']:.1f} | "
               f"{1000 * r['raycast_4_agents_60_vehicles_s']:.0f} ms |")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=2))
+    write_json(a.json, res)
     return 0
 
 

@@ -8,7 +8,7 @@ import yaml
 
 from world4v2x.config import DataConfig, WildConfig, load_config
 from world4v2x.data import (ClipDataset, CoopDataset, DatasetError, StreamDataset, collate, collate_clips, index_split,
-                            prepare_cache, prepare_frame, voxelize)
+                            prepare_cache, voxelize)
 from world4v2x.geometry import pose_to_matrix
 
 DATA = DataConfig(eval_range=[-100, -40, -3, 100, 40, 1], use_cache=True)

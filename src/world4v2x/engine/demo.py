@@ -8,8 +8,6 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
 
 from ..config import Config, load_config, parse_overrides, config_to_dict, config_from_dict, _merge
 from ..eval import ap_table, method_table

@@ -32,9 +32,13 @@ def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndar
     return res
 
 
+def _identity(x):
+    return x
+
+
 @torch.no_grad()
 def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None = None, root=None,
-               max_frames: int = 0, progress: bool = True, keep_outputs=None, num_workers: int = 0) -> dict:
+               max_frames: int = 0, progress: bool = True, keep_outputs=None, num_workers: int | None = None) -> dict:
     """Streams every scenario of ``split`` in frame order (fixed ego, memory carried and reset at
     scenario boundaries). Returns frames (for AP / stability), bytes and latencies per frame.
 
@@ -46,11 +50,12 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
     net.eval()
     net.reset()
     wild = wild or cfg.wild
+    num_workers = cfg.train.num_workers if num_workers is None else num_workers
     base = CoopDataset(cfg.data, wild, split, root=root)
     ds = StreamDataset(base, cfg, wild, max_frames=max_frames)
     dev = next(net.parameters()).device
     loader = torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=num_workers,
-                                         collate_fn=lambda f: f)
+                                         collate_fn=_identity, generator=torch.Generator().manual_seed(0))
     frames, nbytes, lat = [], [], []
     for fin in tqdm(loader, total=len(ds), desc=f"eval {split}/{wild.setting}", disable=not progress, leave=False):
         batch = collate([fin]).to(dev)

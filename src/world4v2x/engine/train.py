@@ -14,7 +14,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn as nn
 
@@ -139,39 +138,48 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     t_start = time.time()
     bar = tqdm(total=stop_at, initial=step, desc=f"train {cfg.name}", disable=not progress or rank != 0)
     last_loss = float("nan")
-    while step < stop_at:
+    out_of_time = False
+    while step < stop_at and not out_of_time:
         epoch = step // per_epoch
-        clips = async_clips if step >= async_from else sync_clips
+        use_async = step >= async_from
+        clips = async_clips if use_async else sync_clips
         clips.set_epoch(epoch)
+        # the rest of this epoch (or up to the switch to async), each rank taking its share
+        end = min(per_epoch, stop_at - epoch * per_epoch, (async_from - epoch * per_epoch) if not use_async else per_epoch)
         order = _batches(len(clips), global_batch, cfg.train.seed, epoch)
-        idx = order[step % per_epoch % len(order)]
-        mine = idx[rank::world]
-        steps = [b.to(device) for b in collate_clips([clips[i] for i in mine])]
-        for g in opt.param_groups:
-            g["lr"] = get_lr(step, total, cfg)
-        model.train()
-        terms = runner(steps)
-        opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        if cfg.train.grad_clip > 0:
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-        opt.step()
-        step += 1
-        last_loss = float(terms["total"].detach())
-        if rank == 0:
-            bar.update(1)
-            bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
-            if step % cfg.train.log_every == 0 or step == stop_at:
-                for k, v in terms.items():
-                    writer.add_scalar(f"loss/{k}", float(v.detach()), step)
-                writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
-            if step % cfg.train.ckpt_every == 0 and step < stop_at:
-                save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
-            if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
-                best = _validate(model, cfg, out, writer, step, best, opt, epoch)
-        if max_minutes and time.time() - t_start > 60 * max_minutes:
-            log.warning("time budget of %.1f min reached at step %d of %d", max_minutes, step, total)
-            break
+        mine = [order[i % len(order)][rank::world] for i in range(step - epoch * per_epoch, end)]
+        # its own generator: creating a loader must not draw from the global RNG (exact resume)
+        loader = torch.utils.data.DataLoader(clips, batch_sampler=mine, collate_fn=collate_clips,
+                                             num_workers=cfg.train.num_workers,
+                                             generator=torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch))
+        for steps in loader:
+            steps = [b.to(device) for b in steps]
+            for g in opt.param_groups:
+                g["lr"] = get_lr(step, total, cfg)
+            model.train()
+            terms = runner(steps)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            if cfg.train.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            opt.step()
+            step += 1
+            last_loss = float(terms["total"].detach())
+            if rank == 0:
+                bar.update(1)
+                bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+                if step % cfg.train.log_every == 0 or step == stop_at:
+                    for k, v in terms.items():
+                        writer.add_scalar(f"loss/{k}", float(v.detach()), step)
+                    writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
+                if step % cfg.train.ckpt_every == 0 and step < stop_at:
+                    save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
+                if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
+                    best = _validate(model, cfg, out, writer, step, best, opt, epoch)
+            if max_minutes and time.time() - t_start > 60 * max_minutes:
+                log.warning("time budget of %.1f min reached at step %d of %d", max_minutes, step, total)
+                out_of_time = True
+                break
     bar.close()
     info = {"steps": step, "total_steps": total, "minutes": (time.time() - t_start) / 60, "last_loss": last_loss}
     if rank == 0:

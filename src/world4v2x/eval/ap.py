@@ -58,17 +58,19 @@ def check_frames(frames) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return out
 
 
-def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds) -> tuple[np.ndarray, np.ndarray]:
+def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds, return_gt: bool = False):
     """Greedy matching of one frame.
 
     Returns ``(order, tp)``: ``order`` the detections' indices by descending score (stable), and
     ``tp`` (len(thresholds), N) bool flags in that order. A detection takes the remaining GT box of
-    highest IoU (ties: the lower GT index) and is a TP when that IoU >= the threshold.
+    highest IoU (ties: the lower GT index) and is a TP when that IoU >= the threshold. With
+    ``return_gt`` also ``gt_of`` (len(thresholds), N): the matched GT index, -1 for an FP.
     """
     order = np.argsort(-scores, kind="stable")
     tp = np.zeros((len(thresholds), len(pred)), dtype=bool)
+    gt_of = np.full((len(thresholds), len(pred)), -1, dtype=np.int64)
     if len(pred) == 0 or len(gt) == 0:
-        return order, tp
+        return (order, tp, gt_of) if return_gt else (order, tp)
     iou = bev_iou(pred[order], gt)
     low = min(thresholds)
     # only pairs that can ever match are visited: per detection its GT candidates by descending IoU
@@ -87,8 +89,9 @@ def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds
                     if v >= thr:
                         used.add(j)
                         tp[k, d] = True
+                        gt_of[k, d] = j
                     break
-    return order, tp
+    return (order, tp, gt_of) if return_gt else (order, tp)
 
 
 def voc_ap(tp: np.ndarray, num_gt: int) -> float:

@@ -10,24 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import bev_iou
+from .ap import match_frame
 
 
 def _matches(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thr: float) -> dict:
     """GT index -> matched detection index, by the same greedy rule as AP."""
-    out: dict = {}
-    if len(pred) == 0 or len(gt) == 0:
-        return out
-    order = np.argsort(-scores, kind="stable")
-    iou = bev_iou(pred[order], gt)
-    used = np.zeros(len(gt), bool)
-    for d in range(len(order)):
-        cand = np.where(used, -1.0, iou[d])
-        j = int(np.argmax(cand))
-        if cand[j] >= thr:
-            used[j] = True
-            out[j] = int(order[d])
-    return out
+    order, _, gt_of = match_frame(pred, scores, gt, (thr,), return_gt=True)
+    return {int(j): int(order[d]) for d, j in enumerate(gt_of[0]) if j >= 0}
 
 
 def temporal_stability(frames, iou_threshold: float = 0.5) -> dict:

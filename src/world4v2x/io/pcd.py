@@ -119,7 +119,7 @@ def read_pcd(path) -> np.ndarray:
             col += c
     elif kind == "binary":
         try:
-            dt = np.dtype([(f if c == 1 else (f, (c,)), _NP_TYPES[(t, s)]) if c == 1 else (f, _NP_TYPES[(t, s)], (c,))
+            dt = np.dtype([(f, _NP_TYPES[(t, s)]) if c == 1 else (f, _NP_TYPES[(t, s)], (c,))
                            for f, s, t, c in zip(fields, sizes, types, counts)])
         except KeyError as exc:
             raise PCDError(f"{path}: unsupported TYPE/SIZE {exc}") from exc

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..geometry import invert_rigid, pose_to_matrix
 from ..io import write_pcd
 from .lidar import LidarSpec, cast
 from .town import DT, Traffic, make_patches, make_town, spawn_traffic, step_traffic
