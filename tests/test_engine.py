@@ -124,3 +124,21 @@ def test_streaming_detector_python_use(tiny_data, tmp_path):
                                           [a.is_rsu for a in s.agents], scene=scn.name)
         np.testing.assert_allclose(boxes, seq[t][0], atol=1e-5)
         np.testing.assert_allclose(scores, seq[t][1], atol=1e-6)
+
+
+def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
+    from world4v2x.engine.demo import run_demo
+
+    (tiny_data / ".world4v2x-demo-complete").write_text("{}")  # the fixture is already simulated
+    off = ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"]
+    methods = {"world4v2x": ("tiny", []), "framewise": ("tiny", off), "single": ("tiny", off + ["model.mode=single"])}
+    report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, methods=methods,
+                      overrides=["train.max_steps=2", "train.eval_every=0"])
+    text = report.read_text()
+    assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
+    assert "global sort" in text and "local sort" in text
+    res = json.loads((tmp_path / "demo" / "results.json").read_text())
+    assert set(res["results"]["world4v2x"]) == {"sync", "async"}
+    assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2, 0.4, 0.6]
+    for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png"):
+        assert (tmp_path / "demo" / fig).stat().st_size > 5000

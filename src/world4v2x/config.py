@@ -321,11 +321,12 @@ def _check_section(raw: dict, cls: type, prefix: str, where: str) -> dict:
     return out
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_dicts(base: dict, over: dict) -> dict:
+    """Recursive merge: keys of ``over`` replace those of ``base``; mappings merge."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = merge_dicts(out[k], v)
         else:
             out[k] = v
     return out
@@ -378,7 +379,7 @@ def _read_chain(path: Path, seen: tuple = ()) -> dict:
     base_path = (path.parent / base) if not Path(base).is_absolute() else Path(base)
     if not base_path.suffix:
         base_path = base_path.with_suffix(".yaml")
-    return _merge(_read_chain(base_path, seen + (path,)), checked)
+    return merge_dicts(_read_chain(base_path, seen + (path,)), checked)
 
 
 def parse_overrides(overrides: list[str]) -> dict:
@@ -401,7 +402,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     p = resolve_config_path(path)
     raw = _read_chain(p)
     if overrides:
-        raw = _merge(raw, _check_section(parse_overrides(overrides), Config, "", "command line"))
+        raw = merge_dicts(raw, _check_section(parse_overrides(overrides), Config, "", "command line"))
     cfg = _instantiate(Config, raw, "", str(p))
     cfg.validate(str(p))
     return cfg

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 
-from ..config import Config, load_config, parse_overrides, config_to_dict, config_from_dict, _merge
+from ..config import Config, config_from_dict, config_to_dict, load_config, merge_dicts, parse_overrides
 from ..eval import ap_table, method_table
 from ..models import build_model
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
@@ -19,7 +19,8 @@ from .train import default_device, train
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[3]
-DEMO_METHODS = {"world4v2x": "demo", "framewise": "demo_framewise", "single": "demo_single"}
+# method -> (shipped config, overrides); the baselines are thin configs over the same model
+DEMO_METHODS = {"world4v2x": ("demo", []), "framewise": ("demo_framewise", []), "single": ("demo_single", [])}
 NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
 
 
@@ -29,7 +30,7 @@ def load_trained(path, overrides: list[str] | None = None, data_root: str | None
     cfg = checkpoint_config(ck)
     raw = config_to_dict(cfg)
     if overrides:
-        raw = _merge(raw, parse_overrides(overrides))
+        raw = merge_dicts(raw, parse_overrides(overrides))
     if data_root is not None:
         raw["data"]["root"] = str(data_root)
     cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
@@ -104,7 +105,8 @@ class _VisCollector:
 # ----------------------------------------------------------------------------------------------
 
 
-def _ensure_data(data: Path, workers: int, progress: bool) -> None:
+def _ensure_data(data: Path, preset: str, workers: int, progress: bool) -> None:
+    """Simulates (seed 0) and caches the dataset once; a marker file says it is complete."""
     from ..data import prepare_cache
     from ..sim import simulate_dataset
 
@@ -113,37 +115,43 @@ def _ensure_data(data: Path, workers: int, progress: bool) -> None:
         log.info("using the simulated dataset in %s", data)
         return
     t = time.time()
-    simulate_dataset(data, "demo", seed=0, workers=workers, progress=progress)
+    simulate_dataset(data, preset, seed=0, workers=workers, progress=progress)
     prepare_cache(data, progress=progress)
-    marker.write_text(json.dumps({"preset": "demo", "seed": 0, "seconds": time.time() - t}))
+    marker.write_text(json.dumps({"preset": preset, "seed": 0, "seconds": time.time() - t}))
 
 
-def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True, workers=2) -> Path:
-    """Simulate -> train (or load) World4V2X, frame-wise, single -> evaluate -> report.md."""
+def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True, workers=2, methods=None,
+             overrides=(), preset="demo") -> Path:
+    """Simulate -> train (or load) World4V2X, frame-wise, single -> evaluate -> report.md.
+
+    ``methods`` / ``overrides`` / ``preset`` exist for tests (smaller configs, fewer steps).
+    """
     t0 = time.time()
     out, data = Path(out), Path(data)
     out.mkdir(parents=True, exist_ok=True)
-    _ensure_data(data, workers, progress)
+    methods = methods or DEMO_METHODS
+    _ensure_data(data, preset, workers, progress)
     timings = {"simulate_and_cache_s": time.time() - t0}
     ckpts = {}
-    for name, cfg_name in DEMO_METHODS.items():
+    for name, (cfg_name, extra) in methods.items():
         if pretrained:
             ck = REPO / "checkpoints" / "demo" / f"{name}.pt"
             if not ck.is_file():
                 raise FileNotFoundError(f"{ck}: no shipped checkpoint; run the demo without --pretrained")
             ckpts[name] = ck
             continue
-        cfg = load_config(cfg_name, [f"data.root={data}"])
+        cfg = load_config(cfg_name, [f"data.root={data}", *extra, *overrides])
         t = time.time()
         info = train(cfg, out / name, progress=progress)
         timings[f"train_{name}_s"] = time.time() - t
         ckpts[name] = out / name / "latest.pt"
         log.info("%s: %d steps in %.1f min", name, info["steps"], info["minutes"])
 
-    results, curves, vis_rows, maps = {}, {}, [], None
+    results, curves, vis_rows, maps, fig_cfg = {}, {}, [], None, None
     t = time.time()
     for name, ck in ckpts.items():
         model, cfg, _ = load_trained(ck, data_root=str(data))
+        fig_cfg = fig_cfg or cfg
         results[name] = {}
         for setting in ("sync", "async"):
             collect = _VisCollector(cfg) if setting == "async" else None
@@ -168,10 +176,9 @@ def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True,
 
     from ..viz import plot_detection_sequence, plot_maps, plot_noise_curve
 
-    demo_cfg = load_config("demo")
-    plot_detection_sequence(vis_rows, out / "fig5_detections.png", demo_cfg.data.eval_range)
+    plot_detection_sequence(vis_rows, out / "fig5_detections.png", fig_cfg.data.eval_range)
     if maps:
-        plot_maps(maps, out / "fig6_maps.png", demo_cfg.data.lidar_range)
+        plot_maps(maps, out / "fig6_maps.png", fig_cfg.data.lidar_range)
     plot_noise_curve(curves, out / "fig4_pose_noise.png")
     write_json({"results": results, "pose_noise_ap07_global": curves, "timings": timings,
                 "checkpoints": {k: str(v) for k, v in ckpts.items()}}, out / "results.json")

@@ -17,7 +17,9 @@ def method_table(rows: dict, order: str = "global") -> str:
 
     ``rows``: method -> {"sync": evaluate-output, "async": evaluate-output}.
     """
-    out = [f"| Method | Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |  ({order} sort)",
+    label = {"global": "global sort: all detections of the split ranked by score (the standard)",
+             "local": "local sort: per-frame lists in frame order (OpenCOOD default, OPV2V paper)"}[order]
+    out = [f"AP in %, {label}", "", "| Method | Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |",
            "|---|---|---|---|---|"]
     for name, r in rows.items():
         cells = []
