@@ -74,7 +74,7 @@ def shapely_reference(frames, thr):
         scores_all.extend(sc[keep])
         n_gt += len(gt)
     g = np.argsort(-np.asarray(scores_all), kind="stable")
-    return {f"{t:.1f}": {"local": voc_ap(np.array(tps[t]), n_gt), "global": voc_ap(np.array(tps[t])[g], n_gt)} for t in thr}
+    return {f"{t:g}": {"local": voc_ap(np.array(tps[t]), n_gt), "global": voc_ap(np.array(tps[t])[g], n_gt)} for t in thr}
 
 
 def main() -> int:

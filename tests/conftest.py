@@ -12,9 +12,8 @@ import yaml
 
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
 
+# ../shared/fixtures beside the checkout (CI lays shared/ there too, read-only)
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
-if not FIXTURES.is_dir():  # CI has shared/ beside the checkout
-    FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
 
 
 @pytest.fixture(scope="session")

@@ -131,5 +131,5 @@ def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS) -> dict:
     g = np.argsort(-all_scores, kind="stable")
     ap = {}
     for k, t in enumerate(thr):
-        ap[f"{t:.1f}"] = {"local": voc_ap(tp_local[k], num_gt), "global": voc_ap(tp_local[k][g], num_gt)}
+        ap[f"{t:g}"] = {"local": voc_ap(tp_local[k], num_gt), "global": voc_ap(tp_local[k][g], num_gt)}
     return {"ap": ap, "num_gt": int(num_gt), "num_pred": int(len(all_scores))}
