@@ -195,3 +195,25 @@ def test_gaussian_radius_and_targets():
     (boxes, scores), = decode_boxes(maps, grid, top_k=3)
     np.testing.assert_allclose(boxes[0].numpy(), [0.25, 0.75, -1.0, 4.0, 2.0, 1.5, 0.3], atol=1e-5)
     assert scores[0] > 0.99 and scores[1] < 0.01
+
+
+def test_communication_warps_into_the_ego_frame(tiny_cfg, clip_steps):
+    model = build_model(tiny_cfg).eval()
+    b = clip_steps[0]
+    n = b.record_len.tolist()
+    rows = sum(n)
+    h, w = tiny_cfg.bev_shape
+    x = torch.zeros(rows, 2, h, w)
+    m = torch.ones(rows, 1, h, w)
+    pair = torch.eye(4).repeat(2, max(n), max(n), 1, 1)
+    cell = tiny_cfg.bev_cell[0]
+    pair[0, 1, 0, 0, 3] = 2 * cell  # agent 1 of sample 0 sits two cells ahead of its ego
+    x[1, 0, 5, 10] = 1.0
+    x[0, 1, 3, 3] = 7.0  # the ego's own map is left as it is
+    xw, mw, valid = model.communicate(x, m, dataclasses.replace(b, pairwise_t=pair))
+    assert xw[1, 0, 5, 12] == pytest.approx(1.0, abs=1e-5) and float(xw[1, 0].sum()) == pytest.approx(1.0, abs=1e-4)
+    assert xw[0, 1, 3, 3] == 7.0
+    # the two columns at the far end are not covered by agent 1's map
+    assert not valid[1, 0, :, :2].any() and valid[1, 0, :, 2:].all() and valid[0].all()
+    fused = model.fusion(xw, valid, b.record_len)
+    assert fused[0, 0, 5, 12] == pytest.approx(1.0, abs=1e-5) and fused[0, 1, 3, 3] == 7.0
