@@ -9,7 +9,7 @@ data:
   max_pillars: 6000
   eval_range: [-50.0, -25.0, -3.0, 50.0, 25.0, 1.0]
   max_agents: 4
-  clip_length: 4  # DESIGN default: the memory is trained on 4-frame sequences
+  clip_length: 3  # DESIGN default is 4; 3 keeps the CPU budget (the shipped checkpoints use 3)
   clip_stride: 2
 model:
   encoder:

@@ -8,6 +8,7 @@ from world4v2x.config import load_config
 from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
 from world4v2x.engine.train import ClipObjective
 from world4v2x.models import build_model
+from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
 from world4v2x.models.observability import normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
@@ -217,3 +218,15 @@ def test_communication_warps_into_the_ego_frame(tiny_cfg, clip_steps):
     assert not valid[1, 0, :, :2].any() and valid[1, 0, :, 2:].all() and valid[0].all()
     fused = model.fusion(xw, valid, b.record_len)
     assert fused[0, 0, 5, 12] == pytest.approx(1.0, abs=1e-5) and fused[0, 1, 3, 3] == 7.0
+
+
+def test_inference_chunking_is_exact(tiny_cfg, clip_steps):
+    model = build_model(tiny_cfg).eval()
+    b = clip_steps[0]
+    rows = int(b.record_len.sum())
+    with torch.no_grad():
+        feats = model.encoder.vfe._pillars(b.pillars, b.pillar_counts, b.pillar_coords)  # one piece
+        whole = model.encoder.backbone(scatter_to_bev(feats, b.pillar_coords, rows, model.encoder.nx, model.encoder.ny))
+        model.encoder.vfe.chunk = 7  # many chunks
+        chunked = model.encoder(b.pillars, b.pillar_counts, b.pillar_coords, rows)
+    torch.testing.assert_close(chunked, whole, atol=1e-5, rtol=1e-5)

@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", required=True, help="dataset root")
     s.add_argument("--split", default="test")
     s.add_argument("--setting", default="both", choices=["sync", "async", "both"])
-    s.add_argument("--out", default=None, help="output folder (default: eval_<split> beside the checkpoint)")
+    s.add_argument("--out", default=None, help="output folder (default: runs/eval_<config name>_<split>)")
     s.add_argument("--save-vis", action="store_true", help="write detection and map pictures")
     s.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames (0: all)")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")

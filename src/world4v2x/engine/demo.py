@@ -44,7 +44,7 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
                         save_vis=False, progress=True, max_frames=0) -> dict:
     """Streams ``split`` for each setting, writes ``results.json`` and ``results.md``."""
     model, cfg, ck = load_trained(path, overrides, data)
-    out = Path(out_dir) if out_dir else Path(ck["path"]).parent / f"eval_{split}"
+    out = Path(out_dir) if out_dir else Path("runs") / f"eval_{cfg.name}_{split}"
     out.mkdir(parents=True, exist_ok=True)
     all_res = {}
     for setting in settings:

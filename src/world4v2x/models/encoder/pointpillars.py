@@ -22,10 +22,23 @@ class PillarVFE(nn.Module):
         self.out_channels = out_channels
 
     def forward(self, points: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        """(P, T, 4) points, (P,) counts, (P, 3) (row, iy, ix) -> (P, C) pillar features."""
-        p, t, _ = points.shape
+        """(P, T, 4) points, (P,) counts, (P, 3) (row, iy, ix) -> (P, C) pillar features.
+
+        Outside training the pillars go through in chunks: BatchNorm then uses its running
+        statistics, so the result is the same, and the (P, T, C) temporaries stay small.
+        """
+        p = points.shape[0]
         if p == 0:
             return points.new_zeros((0, self.out_channels))
+        if not self.training and p > self.chunk:
+            return torch.cat([self._pillars(points[i : i + self.chunk], counts[i : i + self.chunk], coords[i : i + self.chunk])
+                              for i in range(0, p, self.chunk)])
+        return self._pillars(points, counts, coords)
+
+    chunk = 8192
+
+    def _pillars(self, points, counts, coords):
+        p, t, _ = points.shape
         mask = (torch.arange(t, device=points.device)[None, :] < counts[:, None]).to(points.dtype)[..., None]
         xyz = points[..., :3]
         mean = (xyz * mask).sum(1, keepdim=True) / counts.clamp(min=1).to(points.dtype)[:, None, None]
@@ -40,6 +53,7 @@ class PillarVFE(nn.Module):
         feats = torch.cat([points, xyz - mean, xyz - centre], dim=-1) * mask
         x = self.linear(feats)  # (P, T, C)
         x = self.norm(x.reshape(p * t, -1)).reshape(p, t, -1)
+        # padding slots -> 0 after the ReLU: they can never win the max over real points (>= 0)
         x = torch.relu(x) * mask
         return x.max(dim=1).values
 
@@ -108,4 +122,7 @@ class PointPillars(nn.Module):
     def forward(self, pillars, counts, coords, rows: int) -> torch.Tensor:
         feats = self.vfe(pillars, counts, coords)
         bev = scatter_to_bev(feats, coords, rows, self.nx, self.ny)
-        return self.backbone(bev)
+        if self.training:
+            return self.backbone(bev)
+        # inference: one agent at a time keeps the peak memory of the full-resolution maps low
+        return torch.cat([self.backbone(bev[i : i + 1]) for i in range(rows)]) if rows else self.backbone(bev)
