@@ -9,16 +9,15 @@ Boxes are (K, 7) ``(x, y, z, dx, dy, dz, yaw)`` in the ego LiDAR frame, scores (
 
 from __future__ import annotations
 
-import zlib
-
 import numpy as np
 import torch
 
 from .data import FrameInput, Sample, collate, prepare_frame
+from .data.dataset import frame_seed
 from .data.voxelize import voxelize
 from .engine.demo import load_trained
 from .engine.evaluate import boxes_from_output
-from .geometry import pose_to_matrix
+from .geometry import relative_transform
 
 
 class StreamingDetector:
@@ -53,11 +52,11 @@ class StreamingDetector:
                    for p in points]
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
         start = self._last_pose is None
-        motion = np.eye(4) if start else np.linalg.inv(pose_to_matrix(poses[0])) @ pose_to_matrix(self._last_pose)
+        motion = np.eye(4) if start else relative_transform(self._last_pose, poses[0])  # T(ego t-1 -> ego t)
         self._last_pose = poses[0].copy()
         n = len(points)
         fin = FrameInput(pillars, poses, motion, np.zeros(n, np.int64), np.asarray(is_rsu or [False] * n, bool),
                          np.zeros((0, 7), np.float32), np.zeros(0, np.int64), scene, self._frame, 0, start,
-                         (zlib.crc32(scene.encode()) * 1_000_003 + self._frame) % (2**31 - 1), list(range(n)))
+                         frame_seed(scene, self._frame), list(range(n)))
         self._frame += 1
         return self.detect(fin)
