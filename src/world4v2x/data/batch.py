@@ -1,0 +1,217 @@
+"""Samples -> the field's batch contract, and the two iteration orders as torch datasets.
+
+Batch contract (named, typed): per-agent pillars stacked over the batch with ``record_len``;
+pairwise transforms ``(B, L, L, 4, 4)`` from the transmitted (noisy, delayed) poses with
+``T[b, i, j]`` mapping agent i's frame into agent j's; agent 0 of every sample is the ego.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from ..config import Config, WildConfig
+from ..geometry import pairwise_transforms
+from .dataset import PURPOSE_VOXEL, CoopDataset, Sample, draw_rng
+from .voxelize import voxelize
+
+
+@dataclass
+class FrameInput:
+    """One sample, voxelised (NumPy); what the collate consumes."""
+
+    pillars: list  # per agent: (features (P, T, 4), coords (P, 2) (iy, ix), counts (P,))
+    poses: np.ndarray  # (L, 6) transmitted poses, ego first
+    ego_motion: np.ndarray  # (4, 4)
+    delay: np.ndarray  # (L,)
+    is_rsu: np.ndarray  # (L,)
+    gt_boxes: np.ndarray  # (M, 7)
+    gt_ids: np.ndarray  # (M,)
+    scenario: str
+    frame: int
+    ego_id: int
+    scenario_start: bool
+    seed: int
+    agent_ids: list
+
+
+@dataclass
+class CoopBatch:
+    """A batch of cooperative frames (one time step).
+
+    pillars (sum P, T, 4) x, y, z, intensity in each agent's own frame; pillar_coords (sum P, 3)
+    as (agent row in the stacked batch, iy, ix); pillar_counts (sum P,); record_len (B,) agents
+    per sample; pairwise_t (B, L, L, 4, 4); ego_motion (B, 4, 4) T(ego t-1 -> ego t);
+    agent_mask / delay / is_rsu (B, L); gt_boxes (B, G, 7) ego frame at t with gt_mask, gt_ids
+    (B, G); scenario_start (B,) bool; seeds (B,) per (scenario, frame).
+    """
+
+    pillars: torch.Tensor
+    pillar_coords: torch.Tensor
+    pillar_counts: torch.Tensor
+    record_len: torch.Tensor
+    pairwise_t: torch.Tensor
+    ego_motion: torch.Tensor
+    agent_mask: torch.Tensor
+    delay: torch.Tensor
+    is_rsu: torch.Tensor
+    gt_boxes: torch.Tensor
+    gt_mask: torch.Tensor
+    gt_ids: torch.Tensor
+    scenario_start: torch.Tensor
+    seeds: torch.Tensor
+    scenario: list
+    frame: list
+    ego_id: list
+
+    def to(self, device) -> "CoopBatch":
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kw[f.name] = v.to(device, non_blocking=True) if torch.is_tensor(v) else v
+        return CoopBatch(**kw)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.record_len.shape[0])
+
+
+def split_by_agent(x: torch.Tensor, record_len: torch.Tensor) -> list[torch.Tensor]:
+    """(sum N_b, ...) stacked per-agent tensor -> list of B tensors (N_b, ...)."""
+    return list(torch.split(x, [int(n) for n in record_len.tolist()], dim=0))
+
+
+def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
+    """Voxelises every agent of a sample in its own frame."""
+    d = cfg.data
+    pillars = [
+        voxelize(a.points, d.lidar_range, d.voxel_size, d.max_points_per_pillar, d.max_pillars, rng)
+        for a in sample.agents
+    ]
+    return FrameInput(
+        pillars=pillars,
+        poses=np.stack([a.pose for a in sample.agents]),
+        ego_motion=sample.ego_motion,
+        delay=np.array([a.delay for a in sample.agents], dtype=np.int64),
+        is_rsu=np.array([a.is_rsu for a in sample.agents], dtype=bool),
+        gt_boxes=sample.gt_boxes.astype(np.float32),
+        gt_ids=sample.gt_ids.astype(np.int64),
+        scenario=sample.scenario,
+        frame=sample.frame,
+        ego_id=sample.ego_id,
+        scenario_start=sample.scenario_start,
+        seed=sample.seed,
+        agent_ids=[a.agent_id for a in sample.agents],
+    )
+
+
+def collate(frames: list[FrameInput]) -> CoopBatch:
+    """FrameInputs of one time step -> CoopBatch."""
+    b = len(frames)
+    lmax = max(len(f.pillars) for f in frames)
+    gmax = max(1, max(len(f.gt_boxes) for f in frames))
+    feats, coords, counts = [], [], []
+    row = 0
+    for f in frames:
+        for fe, co, cn in f.pillars:
+            feats.append(fe)
+            coords.append(np.concatenate([np.full((len(co), 1), row, np.int64), co], axis=1))
+            counts.append(cn)
+            row += 1
+    pair = np.tile(np.eye(4), (b, lmax, lmax, 1, 1))
+    mask = np.zeros((b, lmax), bool)
+    delay = np.zeros((b, lmax), np.int64)
+    rsu = np.zeros((b, lmax), bool)
+    gt = np.zeros((b, gmax, 7), np.float32)
+    gmask = np.zeros((b, gmax), bool)
+    gids = np.full((b, gmax), -1, np.int64)
+    for i, f in enumerate(frames):
+        n = len(f.pillars)
+        pair[i, :n, :n] = pairwise_transforms(f.poses)
+        mask[i, :n] = True
+        delay[i, :n] = f.delay
+        rsu[i, :n] = f.is_rsu
+        m = len(f.gt_boxes)
+        gt[i, :m], gmask[i, :m], gids[i, :m] = f.gt_boxes, True, f.gt_ids
+    t = torch.from_numpy
+    return CoopBatch(
+        pillars=t(np.concatenate(feats)) if feats else torch.zeros(0, 1, 4),
+        pillar_coords=t(np.concatenate(coords)),
+        pillar_counts=t(np.concatenate(counts)),
+        record_len=torch.tensor([len(f.pillars) for f in frames], dtype=torch.long),
+        pairwise_t=t(pair.astype(np.float32)),
+        ego_motion=t(np.stack([f.ego_motion for f in frames]).astype(np.float32)),
+        agent_mask=t(mask),
+        delay=t(delay),
+        is_rsu=t(rsu),
+        gt_boxes=t(gt),
+        gt_mask=t(gmask),
+        gt_ids=t(gids),
+        scenario_start=torch.tensor([f.scenario_start for f in frames]),
+        seeds=torch.tensor([f.seed for f in frames], dtype=torch.long),
+        scenario=[f.scenario for f in frames],
+        frame=[f.frame for f in frames],
+        ego_id=[f.ego_id for f in frames],
+    )
+
+
+def collate_clips(clips: list[list[FrameInput]]) -> list[CoopBatch]:
+    """A batch of clips (each L frames, one ego) -> L CoopBatches, one per time step."""
+    length = len(clips[0])
+    return [collate([c[k] for c in clips]) for k in range(length)]
+
+
+class ClipDataset(torch.utils.data.Dataset):
+    """Training clips of L consecutive frames of one scenario with one random CAV ego."""
+
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None):
+        self.base = base
+        self.cfg = cfg
+        self.wild = wild or base.wild
+        self.items = base.clips(cfg.data.clip_length, cfg.data.clip_stride)
+        self.epoch = 0
+        if not self.items:
+            raise ValueError(
+                f"{base}: no scenario has {cfg.data.clip_length} frames for a training clip"
+            )
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> list[FrameInput]:
+        scn, start = self.items[i]
+        g = np.random.default_rng([self.cfg.train.seed, self.epoch, i])
+        ego = int(g.choice(scn.cavs))
+        out = []
+        for t in range(start, start + self.cfg.data.clip_length):
+            s = self.base.sample(scn, t, ego, self.wild)
+            s.scenario_start = t == start  # memory starts empty at every clip
+            out.append(prepare_frame(s, self.cfg, g))
+        return out
+
+
+class StreamDataset(torch.utils.data.Dataset):
+    """Every frame of a split in streaming order with the fixed ego (the evaluation order)."""
+
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, max_frames: int = 0):
+        self.base = base
+        self.cfg = cfg
+        self.wild = wild or base.wild
+        self.items = list(base.stream())
+        if max_frames and len(self.items) > max_frames:
+            # keep whole scenarios from the start so streaming stays in order
+            self.items = self.items[:max_frames]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> FrameInput:
+        scn, t, ego = self.items[i]
+        s = self.base.sample(scn, t, ego, self.wild)
+        rng = draw_rng(self.wild.seed, scn.name, t, ego, PURPOSE_VOXEL)
+        return prepare_frame(s, self.cfg, rng)

@@ -1,0 +1,385 @@
+"""OPV2V / V2XSet on disk: index, raw frame loading (with the optional cache) and samples.
+
+Layout (DESIGN.md sec. 6)::
+
+    <root>/<split>/<scenario>/<agent id>/<stem>.pcd + <stem>.yaml
+
+A negative agent id is a roadside unit. Frames are positions in the sorted stem list (100 ms
+each). ``prepare`` writes ``<stem>.npy`` (points) and ``<stem>.json`` (the yaml) beside the
+originals; they are used when present and not older than their source.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..config import DataConfig, WildConfig
+from ..geometry import boxes_to_corners, corners_in_range, relative_transform, vehicles_to_boxes
+from ..io import PCDError, read_pcd
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "validate", "test")
+_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class DatasetError(ValueError):
+    """The dataset on disk is malformed; the message names the file and the problem."""
+
+
+# ----------------------------------------------------------------------------------------------
+# index
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Scenario:
+    """One scenario folder: its agents and the shared, sorted frame stems."""
+
+    split: str
+    name: str
+    path: Path
+    agents: list[int]
+    stems: list[str]
+
+    @property
+    def cavs(self) -> list[int]:
+        return sorted(a for a in self.agents if a >= 0)
+
+    @property
+    def rsus(self) -> list[int]:
+        return sorted(a for a in self.agents if a < 0)
+
+    def frame_path(self, agent: int, t: int, suffix: str) -> Path:
+        return self.path / str(agent) / f"{self.stems[t]}{suffix}"
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+
+def _agent_dirs(scn_path: Path) -> list[tuple[int, Path]]:
+    out = []
+    for p in sorted(scn_path.iterdir()):
+        if not p.is_dir():
+            continue
+        try:
+            out.append((int(p.name), p))
+        except ValueError:
+            log.debug("skipping non-agent folder %s", p)
+    return out
+
+
+def index_split(root, split: str) -> list[Scenario]:
+    """Scans ``root/split`` -> scenarios sorted by name. Raises DatasetError on a broken layout."""
+    base = Path(root) / split
+    if not base.is_dir():
+        raise DatasetError(f"{base}: no such split folder (expected {Path(root)}/{{{','.join(SPLITS)}}})")
+    scenarios = []
+    for scn in sorted(p for p in base.iterdir() if p.is_dir()):
+        agents = _agent_dirs(scn)
+        if not agents:
+            raise DatasetError(f"{scn}: scenario holds no agent folders (numeric CARLA ids)")
+        stems_of = {}
+        for aid, ap in agents:
+            names = os.listdir(ap)
+            yamls = {n[:-5] for n in names if n.endswith(".yaml")}
+            pcds = {n[:-4] for n in names if n.endswith(".pcd")}
+            if yamls - pcds:
+                s = sorted(yamls - pcds)[0]
+                raise DatasetError(f"{ap / (s + '.yaml')}: frame yaml without its .pcd")
+            if pcds - yamls:
+                s = sorted(pcds - yamls)[0]
+                raise DatasetError(f"{ap / (s + '.pcd')}: point cloud without its .yaml")
+            stems_of[aid] = sorted(yamls)
+        ref_id, ref = agents[0][0], stems_of[agents[0][0]]
+        if not ref:
+            raise DatasetError(f"{scn / str(ref_id)}: agent folder holds no frames")
+        for aid, stems in stems_of.items():
+            if stems != ref:
+                diff = sorted(set(stems) ^ set(ref))[:3]
+                raise DatasetError(
+                    f"{scn}: agents {ref_id} and {aid} have different frame lists "
+                    f"({len(ref)} vs {len(stems)} frames; first differing stems {diff})"
+                )
+        if not any(a >= 0 for a, _ in agents):
+            raise DatasetError(f"{scn}: no connected vehicle (only roadside units); no ego possible")
+        scenarios.append(Scenario(split, scn.name, scn, sorted(stems_of), ref))
+    if not scenarios:
+        raise DatasetError(f"{base}: split holds no scenarios")
+    return scenarios
+
+
+# ----------------------------------------------------------------------------------------------
+# raw frames (+ cache)
+# ----------------------------------------------------------------------------------------------
+
+_REQUIRED = ("lidar_pose", "vehicles")
+
+
+def _fresh(cache: Path, src: Path) -> bool:
+    try:
+        return cache.stat().st_mtime >= src.stat().st_mtime
+    except FileNotFoundError:
+        return False
+
+
+def _check_meta(meta, path: Path) -> dict:
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: frame yaml must be a mapping")
+    for k in _REQUIRED:
+        if k not in meta:
+            raise DatasetError(f"{path}: missing key '{k}'")
+    pose = meta["lidar_pose"]
+    if not (isinstance(pose, list) and len(pose) == 6):
+        raise DatasetError(f"{path}: 'lidar_pose' must be 6 numbers [x, y, z, roll, yaw, pitch]")
+    if not np.isfinite(np.asarray(pose, dtype=np.float64)).all():
+        raise DatasetError(f"{path}: 'lidar_pose' holds NaN or infinite values")
+    veh = meta["vehicles"] or {}
+    if not isinstance(veh, dict):
+        raise DatasetError(f"{path}: 'vehicles' must be a mapping of actor id -> box")
+    for vid, v in veh.items():
+        for k in ("location", "center", "angle", "extent"):
+            if not isinstance(v, dict) or k not in v:
+                raise DatasetError(f"{path}: vehicle {vid} lacks '{k}'")
+            if not (isinstance(v[k], list) and len(v[k]) == 3):
+                raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers")
+    meta["vehicles"] = {int(k): v for k, v in veh.items()}
+    return meta
+
+
+def load_meta(path: Path, use_cache: bool = True) -> dict:
+    """Frame yaml (or its JSON cache) -> dict with ``lidar_pose`` and ``vehicles`` (int keys)."""
+    cache = path.with_suffix(".json")
+    if use_cache and _fresh(cache, path):
+        with open(cache) as fh:
+            return _check_meta(json.load(fh), cache)
+    try:
+        with open(path) as fh:
+            meta = yaml.load(fh, Loader=_Loader)
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise DatasetError(f"{path}: not valid YAML: {exc}") from exc
+    return _check_meta(meta, path)
+
+
+def load_points(path: Path, use_cache: bool = True) -> np.ndarray:
+    """Point cloud (or its .npy cache) -> (N, 4) float32 in the agent's LiDAR frame."""
+    cache = path.with_suffix(".npy")
+    if use_cache and _fresh(cache, path):
+        try:
+            pts = np.load(cache)
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{cache}: broken cache file ({exc}); delete it or re-run prepare") from exc
+        if pts.ndim != 2 or pts.shape[1] != 4 or pts.dtype != np.float32:
+            raise DatasetError(f"{cache}: cache holds {pts.dtype}{pts.shape}, expected float32 (N, 4)")
+        return pts
+    try:
+        return read_pcd(path)
+    except PCDError as exc:
+        raise DatasetError(str(exc)) from exc
+
+
+def prepare_cache(root, splits=SPLITS, progress: bool = True) -> int:
+    """Writes the binary cache beside every frame of the given splits; returns frames written."""
+    from tqdm import tqdm
+
+    jobs = []
+    for split in splits:
+        if not (Path(root) / split).is_dir():
+            continue
+        for scn in index_split(root, split):
+            for a in scn.agents:
+                for t in range(len(scn)):
+                    jobs.append((scn.frame_path(a, t, ".pcd"), scn.frame_path(a, t, ".yaml")))
+    if not jobs:
+        raise DatasetError(f"{root}: no split folders with frames found")
+    n = 0
+    for pcd, yml in tqdm(jobs, desc="prepare", disable=not progress):
+        try:
+            pts = read_pcd(pcd)
+        except PCDError as exc:
+            raise DatasetError(str(exc)) from exc
+        meta = load_meta(yml, use_cache=False)
+        meta["vehicles"] = {str(k): v for k, v in meta["vehicles"].items()}
+        try:
+            # temporary names then rename: an interrupted prepare never leaves a broken cache file
+            tmp = pcd.with_name(pcd.stem + ".tmp.npy")
+            np.save(tmp, pts)
+            os.replace(tmp, pcd.with_suffix(".npy"))
+            tmpj = yml.with_name(yml.stem + ".tmp.json")
+            with open(tmpj, "w") as fh:
+                json.dump(meta, fh)
+            os.replace(tmpj, yml.with_suffix(".json"))
+        except OSError as exc:
+            raise DatasetError(f"{pcd.parent}: cannot write the cache beside the data ({exc})") from exc
+        n += 1
+    return n
+
+
+# ----------------------------------------------------------------------------------------------
+# samples
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class AgentFrame:
+    """What one agent contributes to a cooperative frame (points in its own LiDAR frame)."""
+
+    agent_id: int
+    is_rsu: bool
+    points: np.ndarray  # (N, 4) float32, own body removed
+    pose: np.ndarray  # (6,) pose as transmitted: delayed and (async) noisy
+    true_pose: np.ndarray  # (6,) pose at the frame the data comes from, without noise
+    delay: int  # frames
+
+
+@dataclass
+class Sample:
+    """One cooperative frame for one ego; agents[0] is the ego."""
+
+    split: str
+    scenario: str
+    frame: int
+    stem: str
+    ego_id: int
+    agents: list[AgentFrame]
+    gt_boxes: np.ndarray  # (M, 7) ego LiDAR frame at time t
+    gt_ids: np.ndarray  # (M,) int64 actor ids
+    ego_motion: np.ndarray  # (4, 4) T(ego at t-1 -> ego at t); identity at t = 0
+    scenario_start: bool
+    dropped: list[int] = field(default_factory=list)  # non-ego agents whose message was lost
+
+    @property
+    def seed(self) -> int:
+        """Deterministic per (scenario, frame) seed, e.g. for the CDR noise at inference."""
+        return frame_seed(self.scenario, self.frame)
+
+
+def frame_seed(scenario: str, frame: int) -> int:
+    """The per-(scenario, frame) seed of a cooperative frame (stable across runs and machines)."""
+    return (zlib.crc32(scenario.encode()) * 1_000_003 + frame) % (2**31 - 1)
+
+
+def draw_rng(seed: int, scenario: str, frame: int, agent: int, purpose: int) -> np.random.Generator:
+    """Generator for one (seed, scenario, frame, agent, purpose): reproducible, no global state."""
+    return np.random.default_rng([seed & 0xFFFFFFFF, zlib.crc32(scenario.encode()), frame, agent + 2**31, purpose])
+
+
+PURPOSE_NOISE, PURPOSE_LOSS, PURPOSE_VOXEL = 1, 2, 3
+
+
+class CoopDataset:
+    """Raw cooperative samples of one split (no batching, no tensors)."""
+
+    def __init__(self, data: DataConfig, wild: WildConfig, split: str, root: str | None = None):
+        self.data = data
+        self.wild = wild
+        self.split = split
+        self.root = Path(root if root is not None else data.root)
+        self.scenarios = index_split(self.root, split)
+        self.stats = {"no_neighbour": 0, "empty_cloud": 0, "dropped_messages": 0}
+
+    def __repr__(self) -> str:
+        n = sum(len(s) for s in self.scenarios)
+        return f"CoopDataset({self.root}/{self.split}: {len(self.scenarios)} scenarios, {n} frames)"
+
+    def _meta(self, scn: Scenario, agent: int, t: int) -> dict:
+        return load_meta(scn.frame_path(agent, t, ".yaml"), self.data.use_cache)
+
+    def _points(self, scn: Scenario, agent: int, t: int) -> np.ndarray:
+        path = scn.frame_path(agent, t, ".pcd")
+        pts = load_points(path, self.data.use_cache)
+        if len(pts) == 0:
+            self.stats["empty_cloud"] += 1
+            log.warning("%s: empty point cloud (agent contributes no pillars)", path)
+            return pts
+        bx0, bx1, by0, by1 = self.data.body_box
+        body = (pts[:, 0] >= bx0) & (pts[:, 0] <= bx1) & (pts[:, 1] >= by0) & (pts[:, 1] <= by1)
+        return pts[~body]
+
+    def test_ego(self, scn: Scenario) -> int:
+        """The fixed ego at evaluation: the smallest CAV id (never a roadside unit)."""
+        return scn.cavs[0]
+
+    def sample(self, scn: Scenario, t: int, ego: int, wild: WildConfig | None = None) -> Sample:
+        """Builds the cooperative frame ``t`` of ``scn`` for ``ego`` under the wild setting."""
+        wild = wild or self.wild
+        d = self.data
+        metas_t = {a: self._meta(scn, a, t) for a in scn.agents}
+        ego_pose = np.asarray(metas_t[ego]["lidar_pose"], dtype=np.float64)
+        # agents in communication range at time t, nearest first, at most max_agents incl. the ego
+        dist = {
+            a: float(np.hypot(*(np.asarray(m["lidar_pose"][:2], dtype=np.float64) - ego_pose[:2])))
+            for a, m in metas_t.items()
+            if a != ego
+        }
+        near = sorted((a for a, r in dist.items() if r <= d.comm_range), key=lambda a: (dist[a], a))
+        members = [ego] + near[: d.max_agents - 1]
+        if len(members) == 1:
+            self.stats["no_neighbour"] += 1
+            log.debug("%s/%s frame %d: ego %d has no neighbour in range", scn.split, scn.name, t, ego)
+
+        # ground truth: current vehicles of all member agents, ego frame at t, deduplicated by id
+        merged: dict = {}
+        for a in members:
+            merged.update(metas_t[a]["vehicles"])
+        try:
+            gt, ids = vehicles_to_boxes(merged, ego_pose)
+        except (ValueError, TypeError) as exc:
+            raise DatasetError(f"{scn.path} frame {scn.stems[t]}: bad vehicle entry: {exc}") from exc
+        if len(gt):
+            keep = corners_in_range(boxes_to_corners(gt), d.eval_range)
+            gt, ids = gt[keep], ids[keep]
+
+        delay = wild.delay_frames
+        agents, dropped = [], []
+        for a in members:
+            is_ego = a == ego
+            if not is_ego and wild.message_loss > 0:
+                if draw_rng(wild.seed, scn.name, t, a, PURPOSE_LOSS).random() < wild.message_loss:
+                    dropped.append(a)
+                    continue
+            ta = t if is_ego else max(t - delay, 0)
+            meta = metas_t[a] if ta == t else self._meta(scn, a, ta)
+            true_pose = np.asarray(meta["lidar_pose"], dtype=np.float64)
+            pose = true_pose.copy()
+            if not is_ego and wild.noisy:
+                g = draw_rng(wild.seed, scn.name, t, a, PURPOSE_NOISE)
+                pose[0] += g.normal(0.0, wild.pose_noise_xy)
+                pose[1] += g.normal(0.0, wild.pose_noise_xy)
+                pose[4] += g.normal(0.0, wild.pose_noise_yaw)
+            agents.append(AgentFrame(a, a < 0, self._points(scn, a, ta), pose, true_pose, t - ta))
+        self.stats["dropped_messages"] += len(dropped)
+
+        if t > 0:
+            prev = np.asarray(self._meta(scn, ego, t - 1)["lidar_pose"], dtype=np.float64)
+            motion = relative_transform(prev, ego_pose)  # T(ego at t-1 -> ego at t)
+        else:
+            motion = np.eye(4)
+        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped)
+
+    # -- iteration orders ------------------------------------------------------------------------
+    def stream(self):
+        """Evaluation order: every scenario in frame order with the fixed ego; yields (scn, t, ego)."""
+        for scn in self.scenarios:
+            ego = self.test_ego(scn)
+            for t in range(len(scn)):
+                yield scn, t, ego
+
+    def clips(self, length: int, stride: int) -> list[tuple[Scenario, int]]:
+        """Training clips: (scenario, first frame) of every window of ``length`` frames."""
+        out = []
+        for scn in self.scenarios:
+            last = len(scn) - length
+            starts = list(range(0, last + 1, max(1, stride))) if last >= 0 else []
+            out.extend((scn, s) for s in starts)
+        return out

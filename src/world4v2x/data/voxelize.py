@@ -1,0 +1,52 @@
+"""Points -> pillars, vectorised (NumPy), in each agent's own LiDAR frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def voxelize(points: np.ndarray, lidar_range, voxel_size, max_points: int, max_pillars: int,
+             rng: np.random.Generator | None = None):
+    """Groups (N, 4) points into BEV pillars.
+
+    Returns ``(features (P, T, 4) float32, coords (P, 2) int64 as (iy, ix), counts (P,) int64)``
+    with T = ``max_points``. Points outside ``lidar_range`` are cropped; a pillar keeps its first
+    ``max_points`` points (in a random order when ``rng`` is given, else file order); when more
+    than ``max_pillars`` pillars are occupied a random subset is kept (``rng``) or the densest.
+    """
+    r = np.asarray(lidar_range, dtype=np.float64)
+    v = np.asarray(voxel_size, dtype=np.float64)
+    nx, ny = int(round((r[3] - r[0]) / v[0])), int(round((r[4] - r[1]) / v[1]))
+    pts = np.asarray(points, dtype=np.float32)
+    keep = (
+        (pts[:, 0] >= r[0]) & (pts[:, 0] < r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] < r[4])
+        & (pts[:, 2] >= r[2]) & (pts[:, 2] < r[5])
+    )
+    pts = pts[keep]
+    if rng is not None and len(pts):
+        pts = pts[rng.permutation(len(pts))]
+    if len(pts) == 0:
+        return np.zeros((0, max_points, 4), np.float32), np.zeros((0, 2), np.int64), np.zeros((0,), np.int64)
+    ix = np.clip(((pts[:, 0] - r[0]) / v[0]).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((pts[:, 1] - r[1]) / v[1]).astype(np.int64), 0, ny - 1)
+    lin = iy * nx + ix
+    order = np.argsort(lin, kind="stable")
+    lin_s = lin[order]
+    uniq, start, counts = np.unique(lin_s, return_index=True, return_counts=True)
+    # rank of each point inside its pillar
+    pillar_of = np.repeat(np.arange(len(uniq)), counts)
+    rank = np.arange(len(lin_s)) - start[pillar_of]
+    if len(uniq) > max_pillars:
+        sel = rng.permutation(len(uniq))[:max_pillars] if rng is not None else np.argsort(-counts, kind="stable")[:max_pillars]
+        sel = np.sort(sel)
+        remap = np.full(len(uniq), -1)
+        remap[sel] = np.arange(len(sel))
+        uniq, counts = uniq[sel], counts[sel]
+        new_pillar = remap[pillar_of]
+    else:
+        new_pillar = pillar_of
+    ok = (rank < max_points) & (new_pillar >= 0)
+    feats = np.zeros((len(uniq), max_points, 4), np.float32)
+    feats[new_pillar[ok], rank[ok]] = pts[order[ok]]
+    coords = np.stack([uniq // nx, uniq % nx], axis=1).astype(np.int64)
+    return feats, coords, np.minimum(counts, max_points).astype(np.int64)
