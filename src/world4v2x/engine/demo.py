@@ -61,8 +61,8 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
         md.append(_extras_line(r))
     md.append(method_table({cfg.name: all_res}))
     (out / "results.md").write_text("\n".join(md))
-    print("\n".join(md))
-    print(f"wrote {out / 'results.json'}")
+    print("\n".join(md))  # the command's own output: the table
+    log.info("wrote %s", out / "results.json")
     return all_res
 
 
@@ -184,8 +184,8 @@ def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True,
                 "checkpoints": {k: str(v) for k, v in ckpts.items()}}, out / "results.json")
     report = _report(results, curves, timings, ckpts, data, pretrained)
     (out / "report.md").write_text(report)
-    print(report)
-    print(f"wrote {out / 'report.md'}")
+    print(report)  # the command's own output: the report
+    log.info("wrote %s", out / "report.md")
     return out / "report.md"
 
 

@@ -80,7 +80,7 @@ class ModelOutput:
     belief: torch.Tensor | None  # (B, Ch, H, W) temporal belief h (None without TCE)
     recon: torch.Tensor  # (B, D, H, W) what the head saw: F(t) (or X^ without CDR)
     bytes_sent: list  # per sample: bytes all non-ego agents transmitted this frame
-    state: WorldState | None
+    state: WorldState | None  # None for models without memory (TCE off)
 
 
 class World4V2X(nn.Module):
@@ -142,11 +142,11 @@ class World4V2X(nn.Module):
             u_hat = 1.0 - m_hat
         # 5. TCE: warp H(t-1), F(t-1) by the ego motion; h = Phi(H, X^, F); H(t) = ConvGRU(H, h)
         with self.timer("tce"):
-            state = self._prepare_state(state, batch, x_hat)
             if self.tce is not None:
+                state = self._prepare_state(state, batch, x_hat)
                 belief, hidden = self.tce(state.hidden, x_hat, state.recon)
             else:
-                belief, hidden = None, state.hidden
+                belief = None  # no memory: nothing to carry or warp
         # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
         with self.timer("cdr"):
             cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
@@ -154,7 +154,7 @@ class World4V2X(nn.Module):
         # 7. CenterPoint head on F(t)
         with self.timer("head"):
             maps = self.head(f)
-        new_state = WorldState(hidden, f, state.keys)
+        new_state = WorldState(hidden, f, state.keys) if self.tce is not None else None
         return ModelOutput(maps, x_hat, m_hat, belief, f, self._bytes(batch, x), new_state)
 
     # ------------------------------------------------------------------------------------------
@@ -186,7 +186,7 @@ class World4V2X(nn.Module):
         """Zero state at a scenario start / ego change; otherwise warped by the ego motion."""
         b, _, h, w = x_hat.shape
         keys = list(zip(batch.scenario, batch.ego_id))
-        n_layers = self.tce.gru_layers if self.tce is not None else 0
+        n_layers = self.tce.gru_layers
         ch = self.cond_channels
         if state is None or state.recon.shape[0] != b:
             hidden = [x_hat.new_zeros((b, ch, h, w)) for _ in range(n_layers)]

@@ -232,8 +232,7 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
             with open(tmp, "w") as fh:
                 yaml.dump(meta, fh, Dumper=_Dumper, sort_keys=False)
             os.replace(tmp, scn_dir / str(aid) / f"{stem}.yaml")
-        # two simulator ticks per stored frame would be 20 Hz; the datasets store every other
-        # tick of a 20 Hz world, i.e. one frame per 100 ms: advance 100 ms
+        # the datasets store one frame per 100 ms (stems step by 2 over CARLA's 20 Hz ticks)
         step_traffic(tr, town, t_sim, rng)
         patches.step()
         t_sim += DT
