@@ -230,3 +230,16 @@ def test_inference_chunking_is_exact(tiny_cfg, clip_steps):
         model.encoder.vfe.chunk = 7  # many chunks
         chunked = model.encoder(b.pillars, b.pillar_counts, b.pillar_coords, rows)
     torch.testing.assert_close(chunked, whole, atol=1e-5, rtol=1e-5)
+
+
+def test_attention_baseline_is_registered_and_runs(tiny_cfg, clip_steps):
+    from world4v2x.models.fusion import FUSIONS
+
+    assert {"max", "mean", "attention"} <= set(FUSIONS)
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.fusion=attention"])
+    out = build_model(cfg).eval()(clip_steps[0])
+    assert torch.isfinite(out.x_hat).all()
+    # one agent only: attention over a single agent returns its own map
+    m = FUSIONS["attention"](channels=4)
+    x = torch.randn(1, 4, 3, 5)
+    torch.testing.assert_close(m(x, torch.ones(1, 1, 3, 5, dtype=torch.bool), torch.tensor([1])), x)

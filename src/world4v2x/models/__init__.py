@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..config import Config
+from . import baselines  # noqa: F401  (registers the baseline stages)
 from .world_model import ModelOutput, World4V2X, WorldState, ego_only
 
 MODELS = {"world4v2x": World4V2X}

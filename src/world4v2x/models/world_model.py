@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 
 from ..config import Config
-from ..data.batch import CoopBatch
+from ..data.batch import CoopBatch, split_by_agent
 from ..eval.comm import message_bytes
 from ..geometry.warp import warp_bev, warp_with_validity
 from .encoder import PointPillars
@@ -178,7 +178,7 @@ class World4V2X(nn.Module):
     @staticmethod
     def _max_mask(m: torch.Tensor, valid: torch.Tensor, record_len: torch.Tensor) -> torch.Tensor:
         out = []
-        for ms, vs in zip(torch.split(m, record_len.tolist()), torch.split(valid, record_len.tolist())):
+        for ms, vs in zip(split_by_agent(m, record_len), split_by_agent(valid, record_len)):
             out.append((ms * vs.to(ms.dtype)).amax(dim=0))
         return torch.stack(out)
 

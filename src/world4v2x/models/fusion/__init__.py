@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from ...data.batch import split_by_agent
+
 FUSIONS: dict = {}
 
 
@@ -29,10 +31,6 @@ def build_fusion(name: str, channels: int) -> nn.Module:
     return FUSIONS[name](channels=channels)
 
 
-def _groups(x: torch.Tensor, record_len: torch.Tensor):
-    return torch.split(x, [int(n) for n in record_len.tolist()], dim=0)
-
-
 @register_fusion("max")
 class MaxFusion(nn.Module):
     """Validity-aware element-wise max over agents (World4V2X's X^, F-Cooper's maxout)."""
@@ -43,7 +41,7 @@ class MaxFusion(nn.Module):
 
     def forward(self, x, valid, record_len):
         out = []
-        for xs, vs in zip(_groups(x, record_len), _groups(valid, record_len)):
+        for xs, vs in zip(split_by_agent(x, record_len), split_by_agent(valid, record_len)):
             filled = xs.masked_fill(~vs, float("-inf")).amax(dim=0)
             out.append(torch.where(torch.isfinite(filled), filled, torch.zeros_like(filled)))
         return torch.stack(out)
@@ -58,29 +56,7 @@ class MeanFusion(nn.Module):
 
     def forward(self, x, valid, record_len):
         out = []
-        for xs, vs in zip(_groups(x, record_len), _groups(valid, record_len)):
+        for xs, vs in zip(split_by_agent(x, record_len), split_by_agent(valid, record_len)):
             w = vs.to(xs.dtype)
             out.append((xs * w).sum(0) / w.sum(0).clamp(min=1.0))
-        return torch.stack(out)
-
-
-@register_fusion("attention")
-class AttentionFusion(nn.Module):
-    """AttFuse-style per-cell scaled dot-product self-attention across agents; the ego's row is kept."""
-
-    def __init__(self, *, channels: int):
-        super().__init__()
-        self.scale = channels**-0.5
-
-    def forward(self, x, valid, record_len):
-        out = []
-        for xs, vs in zip(_groups(x, record_len), _groups(valid, record_len)):
-            n, c, h, w = xs.shape
-            v = xs.flatten(2).permute(2, 0, 1)  # (HW, N, C)
-            score = torch.bmm(v[:, :1], v.transpose(1, 2)) * self.scale  # ego query: (HW, 1, N)
-            mask = vs.flatten(2).permute(2, 1, 0)  # (HW, 1, N)
-            score = score.masked_fill(~mask, float("-inf"))
-            att = torch.softmax(score, dim=-1)
-            att = torch.nan_to_num(att, nan=0.0)
-            out.append(torch.bmm(att, v)[:, 0].permute(1, 0).reshape(c, h, w))
         return torch.stack(out)
