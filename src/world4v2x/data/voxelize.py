@@ -32,7 +32,10 @@ def voxelize(points: np.ndarray, lidar_range, voxel_size, max_points: int, max_p
     lin = iy * nx + ix
     order = np.argsort(lin, kind="stable")
     lin_s = lin[order]
-    uniq, start, counts = np.unique(lin_s, return_index=True, return_counts=True)
+    # pillars from the one sort (np.unique would sort again)
+    start = np.flatnonzero(np.r_[True, lin_s[1:] != lin_s[:-1]])
+    uniq = lin_s[start]
+    counts = np.diff(np.r_[start, len(lin_s)])
     # rank of each point inside its pillar
     pillar_of = np.repeat(np.arange(len(uniq)), counts)
     rank = np.arange(len(lin_s)) - start[pillar_of]
