@@ -14,7 +14,7 @@ import torch
 
 from .data import FrameInput, Sample, collate, prepare_frame
 from .data.dataset import frame_seed
-from .data.voxelize import voxelize
+from .data.batch import voxelize_agents
 from .engine.demo import load_trained
 from .engine.evaluate import boxes_from_output
 from .geometry import relative_transform
@@ -47,9 +47,7 @@ class StreamingDetector:
     def detect_arrays(self, points: list, poses: list, is_rsu: list | None = None, scene: str = "live"):
         """The caller's own arrays: per agent (N, 4) x, y, z, intensity in its LiDAR frame and its
         6-vector pose ``[x, y, z, roll, yaw, pitch]`` (deg, CARLA convention); agent 0 is the ego."""
-        d = self.cfg.data
-        pillars = [voxelize(np.asarray(p, np.float32), d.lidar_range, d.voxel_size, d.max_points_per_pillar, d.max_pillars)
-                   for p in points]
+        pillars = voxelize_agents(points, self.cfg)
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
         start = self._last_pose is None
         motion = np.eye(4) if start else relative_transform(self._last_pose, poses[0])  # T(ego t-1 -> ego t)

@@ -83,15 +83,17 @@ def split_by_agent(x: torch.Tensor, record_len: torch.Tensor) -> list[torch.Tens
     return list(torch.split(x, [int(n) for n in record_len.tolist()], dim=0))
 
 
+def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None = None) -> list:
+    """Per-agent (N, 4) clouds, each in its own frame -> per-agent pillars with the config's grid."""
+    d = cfg.data
+    return [voxelize(np.asarray(p, np.float32), d.lidar_range, d.voxel_size, d.max_points_per_pillar, d.max_pillars, rng)
+            for p in points]
+
+
 def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
     """Voxelises every agent of a sample in its own frame."""
-    d = cfg.data
-    pillars = [
-        voxelize(a.points, d.lidar_range, d.voxel_size, d.max_points_per_pillar, d.max_pillars, rng)
-        for a in sample.agents
-    ]
     return FrameInput(
-        pillars=pillars,
+        pillars=voxelize_agents([a.points for a in sample.agents], cfg, rng),
         poses=np.stack([a.pose for a in sample.agents]),
         ego_motion=sample.ego_motion,
         delay=np.array([a.delay for a in sample.agents], dtype=np.int64),
@@ -204,7 +206,7 @@ class StreamDataset(torch.utils.data.Dataset):
         self.wild = wild or base.wild
         self.items = list(base.stream())
         if max_frames and len(self.items) > max_frames:
-            # keep whole scenarios from the start so streaming stays in order
+            # the first max_frames frames in streaming order (the last scenario may be cut short)
             self.items = self.items[:max_frames]
 
     def __len__(self) -> int:
