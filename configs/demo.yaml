@@ -29,4 +29,5 @@ train:
   async_finetune_fraction: 0.25
   warmup_steps: 30
   ckpt_every: 100
-  val_max_frames: 40
+  val_max_frames: 0  # the whole validation split (3 scenarios)
+  num_workers: 1  # the loader in a worker process overlaps the step (measured 1.2x, benchmarks/train_speed.py)

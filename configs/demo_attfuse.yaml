@@ -1,5 +1,5 @@
 # AttFuse-style baseline: per-cell attention fusion, frame-wise (no SOM/TCE/CDR).
-base: demo_framewise.yaml
+base: demo_maxfuse.yaml
 name: attfuse-demo
 model:
   fusion: attention

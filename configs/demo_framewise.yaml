@@ -1,7 +1,7 @@
-# Frame-wise max-fusion baseline (the paper's Model 3): SOM, TCE and CDR off.
+# The paper's Model 3, the frame-wise baseline: SOM on, TCE and CDR off (masked features, max
+# fusion, the head on X^). Plain max fusion without SOM is `demo_maxfuse`.
 base: demo.yaml
 name: framewise-demo
 model:
-  som: {enabled: false}
   tce: {enabled: false}
   cdr: {enabled: false}

@@ -1,5 +1,5 @@
-# Single-agent detection (no communication), same detector as the frame-wise baseline.
-base: demo_framewise.yaml
+# Single-agent detection (no communication), the same detector as the frame-wise rows, no SOM.
+base: demo_maxfuse.yaml
 name: single-demo
 model:
   mode: single

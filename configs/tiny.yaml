@@ -25,3 +25,4 @@ train:
   warmup_steps: 2
   log_every: 1
   val_max_frames: 6
+  num_workers: 0

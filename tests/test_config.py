@@ -12,8 +12,8 @@ def test_shipped_configs_load_and_derive_sizes():
     d = load_config("demo")
     assert d.grid_size == (128, 64, 1) and d.bev_shape == (32, 64)
     assert load_config("demo_single").model.mode == "single"
-    fw = load_config("demo_framewise").model
-    assert not (fw.som.enabled or fw.tce.enabled or fw.cdr.enabled)
+    fw = load_config("demo_framewise").model  # the paper's Model 3: SOM on, TCE and CDR off
+    assert fw.som.enabled and not (fw.tce.enabled or fw.cdr.enabled)
 
 
 def _write(p, data):

@@ -13,7 +13,17 @@ log = logging.getLogger("world4v2x")
 def _cmd_simulate(a) -> int:
     from .sim import simulate_dataset
 
-    res = simulate_dataset(a.out, a.preset, a.scenarios, a.frames, a.seed, workers=a.workers, progress=not a.quiet)
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        print(f"error: --out {out} is a file, not a dataset folder", file=sys.stderr)
+        return 2
+    if out.is_dir() and any(out.iterdir()) and not a.force:
+        print(f"error: {out} is not empty: simulating into it would mix two datasets; choose an empty folder "
+              "or pass --force", file=sys.stderr)
+        return 2
+
+    res = simulate_dataset(a.out, a.preset, a.scenarios, a.frames, a.seed, workers=a.workers, progress=not a.quiet,
+                           splits=a.splits.split(",") if a.splits else None)
     n = sum(r["frames"] * r["agents"] for r in res)
     print(f"wrote {len(res)} scenarios, {n} agent-frames to {a.out}")
     return 0
@@ -63,7 +73,7 @@ def _cmd_train(a) -> int:
     from .engine.train import train
 
     if a.resume:
-        cfg = checkpoint_config(load_checkpoint(a.resume))
+        cfg = checkpoint_config(load_checkpoint(a.resume, prefer="latest"))
         if a.config_or_overrides:
             log.warning("--resume uses the run's stored config; ignoring %s", a.config_or_overrides)
         out = a.out or (a.resume if Path(a.resume).is_dir() else str(Path(a.resume).parent))
@@ -73,6 +83,12 @@ def _cmd_train(a) -> int:
             return 2
         cfg = load_config(a.config_or_overrides[0], a.config_or_overrides[1:])
         out = a.out or f"runs/{cfg.name}"
+        held = [n for n in ("latest.pt", "best.pt") if (Path(out) / n).exists()]
+        if held and not a.force:
+            print(f"error: {out} already holds a training run ({', '.join(held)}); continue it with "
+                  f"`world4v2x train --resume {out}`, or pass --force to start over there, or choose another --out",
+                  file=sys.stderr)
+            return 2
     info = train(cfg, out, resume=a.resume, progress=not a.quiet, max_minutes=a.max_minutes)
     print(f"trained {info['steps']}/{info['total_steps']} steps in {info['minutes']:.1f} min -> {out}")
     return 0
@@ -84,6 +100,36 @@ def _cmd_eval(a) -> int:
     settings = ["sync", "async"] if a.setting == "both" else [a.setting]
     evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, a.overrides, out_dir=a.out, save_vis=a.save_vis,
                         progress=not a.quiet, max_frames=a.max_frames)
+    return 0
+
+
+def _cmd_compare(a) -> int:
+    import json
+
+    from .eval.bootstrap import compare_table, paired_bootstrap
+
+    res = []
+    for path in (a.results_a, a.results_b):
+        p = Path(path)
+        p = p / "results.json" if p.is_dir() else p
+        try:
+            res.append(json.loads(p.read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            print(f"error: {p}: cannot read results ({exc})", file=sys.stderr)
+            return 2
+    settings = [s for s in res[0] if s in res[1] and isinstance(res[0][s], dict) and "ap" in res[0][s]]
+    if not settings:
+        print(f"error: {a.results_a} and {a.results_b} share no evaluated setting", file=sys.stderr)
+        return 2
+    out = {}
+    for setting in settings:
+        cmp = paired_bootstrap(res[0][setting], res[1][setting], n_boot=a.n_boot, seed=a.seed)
+        out[setting] = cmp
+        print(compare_table(cmp, setting, a.results_a, a.results_b) + "\n")
+    if a.json:
+        from .engine.evaluate import write_json
+
+        write_json(out, a.json)
     return 0
 
 
@@ -113,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=None, help="frames per scenario (10 Hz)")
     s.add_argument("--seed", type=int, default=0, help="world seed: the same seed writes the same dataset")
     s.add_argument("--workers", type=int, default=1, help="processes (one scenario each)")
+    s.add_argument("--splits", default=None, help="comma-separated subset of train,validate,test (default: all)")
+    s.add_argument("--force", action="store_true", help="write into a folder that is not empty")
     s.set_defaults(fn=_cmd_simulate)
 
     s = sub.add_parser("prepare", help="one-time binary cache (.npy points, .json yaml) used automatically")
@@ -136,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="run folder (default runs/<name>)")
     s.add_argument("--resume", default=None, help="run folder or checkpoint to continue exactly")
     s.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this much time")
+    s.add_argument("--force", action="store_true", help="start over in an --out folder that already holds a run")
     s.set_defaults(fn=_cmd_train)
 
     s = sub.add_parser("eval", help="stream a split with the memory and write results.json + a table")
@@ -148,6 +197,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames (0: all)")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")
     s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")
+    s.add_argument("results_a", help="results.json (or its folder) of method A")
+    s.add_argument("results_b", help="results.json (or its folder) of method B, same split")
+    s.add_argument("--n-boot", type=int, default=2000, help="bootstrap replicates")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", default=None, help="also write the comparison here")
+    s.set_defaults(fn=_cmd_compare)
 
     s = sub.add_parser("demo", help="the main job: simulate, train 3 models, evaluate sync/async, write report.md")
     s.add_argument("--out", default="runs/demo")
@@ -177,7 +234,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.fn(args) or 0)
-    except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, KeyError, ValueError) as exc:
+    except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, KeyError, ValueError, OSError) as exc:
         if args.verbose:
             raise
         print(f"error: {exc}", file=sys.stderr)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,10 @@ class DataConfig:
     clip_length: int = 4
     clip_stride: int = 2
     use_cache: bool = True
+    # which agents take part and who is the test ego: "world4v2x" (smallest CAV id; the ego and its
+    # nearest in range) or "opencood" (OpenCOOD's string order of the folder names, its first
+    # max_agents, range on the transmitted pose): the latter reproduces published OPV2V/V2XSet numbers
+    protocol: Literal["world4v2x", "opencood"] = "world4v2x"
 
 
 @dataclass
@@ -108,9 +113,22 @@ class CDRConfig:
     steps: int = 2
     alpha_bar_final: float = 0.5
     schedule: Literal["linear", "cosine"] = "linear"
+    # eps_theta: "film" = a single-scale stack of FiLM conv blocks (body_layers of them);
+    # "unet" = a small U-Net (unet_levels scales, skips, the step and the belief h at every scale)
+    denoiser: Literal["film", "unet"] = "film"
     hidden_channels: int = 64
     body_layers: int = 3
+    unet_levels: int = 3
     time_embed_dim: int = 32
+    # detection loss alone (0, the paper) or plus the denoising loss on the injected noise,
+    # |eps - eps_true|^2 with eps = M^ eps_obs + U^ eps_occ (eq. 7): no ground truth involved
+    denoise_loss_weight: float = 0.0
+    # start of the reverse chain at inference: seeded noise (true) or none, F_S = sqrt(abar_S) X^
+    inference_noise: bool = True
+    # scale of X^ against the unit-variance noise: "none" (the paper's eq. 3 as written) or "rms"
+    # (X^ divided by its per-sample RMS before noising and F_0 multiplied back), so that abar_S
+    # sets the signal-to-noise ratio instead of the learned feature scale
+    input_scale: Literal["none", "rms"] = "none"
 
 
 @dataclass
@@ -119,6 +137,16 @@ class HeadConfig:
     min_overlap: float = 0.1
     min_radius: int = 2
     top_k: int = 100
+
+
+@dataclass
+class ComputeConfig:
+    """How the network runs, not what it computes (may be changed on a trained checkpoint)."""
+
+    # fp32 | bf16 | auto (bf16 where the CPU has AMX/AVX512-BF16 or the GPU is Ampere or newer)
+    precision: Literal["fp32", "bf16", "auto"] = "auto"
+    # channels-last memory layout for the conv stages when running in bf16
+    channels_last: bool = True
 
 
 @dataclass
@@ -171,6 +199,9 @@ class TrainConfig:
     ckpt_every: int = 200
     eval_every: int = 0  # steps; 0: only at the end
     val_max_frames: int = 200
+    # warm start: a checkpoint whose matching weights (same name and shape) initialise the model
+    # before step 0, e.g. a trained Model 3 for World4V2X (encoder, SOM, head); "" = none
+    init_from: str = ""
 
 
 @dataclass
@@ -182,6 +213,7 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     post: PostConfig = field(default_factory=PostConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    compute: ComputeConfig = field(default_factory=ComputeConfig)
 
     # ---- derived sizes: computed once, here -------------------------------------------------
     @property
@@ -215,6 +247,7 @@ class Config:
         d, e = self.data, self.model.encoder
         if len(d.lidar_range) != 6 or len(d.eval_range) != 6 or len(d.voxel_size) != 3:
             raise ConfigError(f"{where}: data.lidar_range/eval_range need 6 numbers, voxel_size 3")
+        self._check_numbers(where)
         for i in range(3):
             if d.lidar_range[i + 3] <= d.lidar_range[i]:
                 raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")
@@ -261,9 +294,73 @@ class Config:
             raise ConfigError(f"{where}: data.clip_length must be >= 1")
 
 
+    # (key, lowest, highest, lowest included): every numeric value is also checked to be finite
+    _RANGES = (
+        ("data.voxel_size", 0.0, None, False), ("data.max_points_per_pillar", 1, None, True),
+        ("data.max_pillars", 1, None, True), ("data.comm_range", 0.0, None, False), ("data.max_agents", 1, None, True),
+        ("data.clip_length", 1, None, True), ("data.clip_stride", 1, None, True),
+        ("wild.transmission_delay_ms", 0.0, None, True), ("wild.backbone_delay_ms", 0.0, None, True),
+        ("wild.pose_noise_xy", 0.0, None, True), ("wild.pose_noise_yaw", 0.0, None, True),
+        ("wild.message_loss", 0.0, 1.0, True),
+        ("model.encoder.pfn_channels", 1, None, True), ("model.encoder.layer_nums", 0, None, True),
+        ("model.encoder.layer_strides", 1, None, True), ("model.encoder.num_filters", 1, None, True),
+        ("model.encoder.upsample_strides", 1, None, True), ("model.encoder.num_upsample_filters", 1, None, True),
+        ("model.encoder.shrink_channels", 0, None, True), ("model.encoder.shrink_stride", 1, 2, True),
+        ("model.som.kernel_size", 1, None, True), ("model.tce.hidden_channels", 1, None, True),
+        ("model.tce.phi_layers", 1, None, True), ("model.tce.gru_layers", 1, None, True),
+        ("model.cdr.hidden_channels", 1, None, True), ("model.cdr.body_layers", 1, None, True),
+        ("model.cdr.unet_levels", 1, 5, True), ("model.cdr.time_embed_dim", 2, None, True),
+        ("model.cdr.denoise_loss_weight", 0.0, None, True), ("model.head.channels", 1, None, True),
+        ("model.head.min_overlap", 0.0, 1.0, False), ("model.head.min_radius", 0, None, True),
+        ("model.head.top_k", 1, None, True),
+        ("loss.heatmap_weight", 0.0, None, True), ("loss.offset_weight", 0.0, None, True), ("loss.z_weight", 0.0, None, True),
+        ("loss.size_weight", 0.0, None, True), ("loss.rot_weight", 0.0, None, True),
+        ("post.score_threshold", 0.0, 1.0, True), ("post.nms_iou", 0.0, 1.0, True), ("post.nms_pre", 1, None, True),
+        ("post.max_detections", 1, None, True), ("post.max_box_size", 0.0, None, False),
+        ("train.lr", 0.0, None, False), ("train.weight_decay", 0.0, None, True), ("train.batch_size", 1, None, True),
+        ("train.epochs", 1, None, True), ("train.max_steps", 0, None, True), ("train.warmup_steps", 0, None, True),
+        ("train.grad_clip", 0.0, None, True), ("train.num_workers", 0, None, True),
+        ("train.async_finetune_fraction", 0.0, 1.0, True), ("train.log_every", 1, None, True),
+        ("train.ckpt_every", 1, None, True), ("train.eval_every", 0, None, True), ("train.val_max_frames", 0, None, True),
+    )
+
+    def _check_numbers(self, where: str) -> None:
+        """Every number finite, and each of ``_RANGES`` within its range; names the key."""
+        def walk(obj, prefix):
+            for f in dataclasses.fields(obj):
+                v = getattr(obj, f.name)
+                key = f"{prefix}{f.name}"
+                if dataclasses.is_dataclass(v):
+                    yield from walk(v, key + ".")
+                else:
+                    yield key, v
+
+        values = dict(walk(self, ""))
+        for key, v in values.items():
+            for x in (v if isinstance(v, list) else [v]):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise ConfigError(f"{where}: key '{key}' must be a finite number, got {x}")
+        for key, lo, hi, lo_in in self._RANGES:
+            v = values[key]
+            for i, x in enumerate(v if isinstance(v, list) else [v]):
+                name = f"{key}[{i}]" if isinstance(v, list) else key
+                bad_lo = lo is not None and (x < lo if lo_in else x <= lo)
+                bad_hi = hi is not None and x > hi
+                if bad_lo or bad_hi:
+                    rng = f"{'[' if lo_in else '('}{lo}, {hi if hi is not None else 'inf'}{']' if hi is not None else ')'}"
+                    raise ConfigError(f"{where}: key '{name}' = {x} is outside its range {rng}")
+        for key in ("data.eval_range",):
+            r = values[key]
+            if len(r) == 6 and any(r[i + 3] <= r[i] for i in range(3)):
+                raise ConfigError(f"{where}: key '{key}': max must exceed min on every axis, got {r}")
+
+
 # ----------------------------------------------------------------------------------------------
 # strict building
 # ----------------------------------------------------------------------------------------------
+
+
+_SCI = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 
 
 def _type_name(tp: Any) -> str:
@@ -288,6 +385,8 @@ def _check_value(value: Any, tp: Any, key: str, where: str) -> Any:
             raise ConfigError(f"{where}: key '{key}' must be a list, got {type(value).__name__}")
         return [_check_value(v, item_tp, f"{key}[{i}]", where) for i, v in enumerate(value)]
     if tp is float:
+        if isinstance(value, str) and _SCI.match(value.strip()):
+            value = float(value)  # YAML 1.1 reads "1e-3" (no dot) as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: key '{key}' must be a number, got {value!r}")
         return float(value)
@@ -403,8 +502,9 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     raw = _read_chain(p)
     if overrides:
         raw = merge_dicts(raw, _check_section(parse_overrides(overrides), Config, "", "command line"))
-    cfg = _instantiate(Config, raw, "", str(p))
-    cfg.validate(str(p))
+    where = f"{p} + command line" if overrides else str(p)
+    cfg = _instantiate(Config, raw, "", where)
+    cfg.validate(where)
     return cfg
 
 

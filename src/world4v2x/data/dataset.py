@@ -71,10 +71,24 @@ def _agent_dirs(scn_path: Path) -> list[tuple[int, Path]]:
         if not p.is_dir():
             continue
         try:
-            out.append((int(p.name), p))
+            aid = int(p.name)
         except ValueError:
             log.debug("skipping non-agent folder %s", p)
+            continue
+        if str(aid) != p.name:  # "0447" or "+5": would silently fold onto another id
+            raise DatasetError(f"{p}: agent folder name is not a canonical CARLA id (expected e.g. '{aid}')")
+        out.append((aid, p))
     return out
+
+
+def opencood_agent_order(agents) -> list[int]:
+    """OpenCOOD's agent order of a scenario: folder names sorted as strings, then the first entry
+    moved to the end if it is negative (a roadside unit). Its first agent is OpenCOOD's ego; the
+    first ``max_cav`` are the agents it uses at all (chosen when it indexes the data)."""
+    names = sorted(str(a) for a in agents)
+    if names and int(names[0]) < 0:
+        names = names[1:] + names[:1]
+    return [int(n) for n in names]
 
 
 def index_split(root, split: str) -> list[Scenario]:
@@ -287,6 +301,7 @@ class CoopDataset:
         self.root = Path(root if root is not None else data.root)
         self.scenarios = index_split(self.root, split)
         self.stats = {"no_neighbour": 0, "empty_cloud": 0, "dropped_messages": 0}
+        self._warned_rsu_ego: set = set()
 
     def __repr__(self) -> str:
         n = sum(len(s) for s in self.scenarios)
@@ -307,8 +322,59 @@ class CoopDataset:
         return pts[~body]
 
     def test_ego(self, scn: Scenario) -> int:
-        """The fixed ego at evaluation: the smallest CAV id (never a roadside unit)."""
+        """The fixed ego at evaluation. ``data.protocol: world4v2x``: the smallest CAV id (never a
+        roadside unit). ``opencood``: the first agent of OpenCOOD's string order (which can be an
+        RSU when a scenario has two of them: warned)."""
+        if self.data.protocol == "opencood":
+            ego = opencood_agent_order(scn.agents)[0]
+            if ego < 0 and scn.name not in self._warned_rsu_ego:
+                self._warned_rsu_ego.add(scn.name)
+                log.warning("%s/%s: OpenCOOD's rule makes roadside unit %d the ego (data.protocol=opencood)",
+                            scn.split, scn.name, ego)
+            return ego
         return scn.cavs[0]
+
+    def _members(self, scn: Scenario, t: int, ego: int, metas_t: dict, wild: WildConfig) -> list[int]:
+        """The agents of frame ``t``, ego first, by ``data.protocol``:
+
+        - ``world4v2x``: agents within ``comm_range`` of the ego at t on their current true
+          positions, nearest first, at most ``max_agents`` with the ego (the same set in sync and
+          async);
+        - ``opencood``: the first ``max_agents`` of OpenCOOD's string order (before any range
+          check, the ego kept), then those whose transmitted pose (delayed and, in async, noisy,
+          as OpenCOOD's loader computes it) lies within ``comm_range`` of the ego's pose, in that order.
+        """
+        d = self.data
+        ego_xy = np.asarray(metas_t[ego]["lidar_pose"][:2], dtype=np.float64)
+        if d.protocol == "opencood":
+            order = opencood_agent_order(scn.agents)
+            kept = order[: d.max_agents]
+            if ego not in kept:  # a training ego outside OpenCOOD's cap: keep it, drop the last
+                kept = [ego] + kept[: d.max_agents - 1]
+            members = [ego]
+            for a in kept:
+                if a == ego:
+                    continue
+                pose = self._transmitted_pose(scn, t, a, metas_t, wild)
+                if float(np.hypot(*(pose[:2] - ego_xy))) <= d.comm_range:
+                    members.append(a)
+            return members
+        dist = {a: float(np.hypot(*(np.asarray(m["lidar_pose"][:2], dtype=np.float64) - ego_xy)))
+                for a, m in metas_t.items() if a != ego}
+        near = sorted((a for a, r in dist.items() if r <= d.comm_range), key=lambda a: (dist[a], a))
+        return [ego] + near[: d.max_agents - 1]
+
+    def _transmitted_pose(self, scn: Scenario, t: int, a: int, metas_t: dict, wild: WildConfig):
+        """(true pose at t - delay, transmitted pose): non-ego agents' delayed pose plus pose noise."""
+        ta = max(t - wild.delay_frames, 0)
+        meta = metas_t[a] if ta == t else self._meta(scn, a, ta)
+        pose = np.asarray(meta["lidar_pose"], dtype=np.float64).copy()
+        if wild.noisy:
+            g = draw_rng(wild.seed, scn.name, t, a, PURPOSE_NOISE)
+            pose[0] += g.normal(0.0, wild.pose_noise_xy)
+            pose[1] += g.normal(0.0, wild.pose_noise_xy)
+            pose[4] += g.normal(0.0, wild.pose_noise_yaw)
+        return pose
 
     def sample(self, scn: Scenario, t: int, ego: int, wild: WildConfig | None = None) -> Sample:
         """Builds the cooperative frame ``t`` of ``scn`` for ``ego`` under the wild setting."""
@@ -316,14 +382,7 @@ class CoopDataset:
         d = self.data
         metas_t = {a: self._meta(scn, a, t) for a in scn.agents}
         ego_pose = np.asarray(metas_t[ego]["lidar_pose"], dtype=np.float64)
-        # agents in communication range at time t, nearest first, at most max_agents incl. the ego
-        dist = {
-            a: float(np.hypot(*(np.asarray(m["lidar_pose"][:2], dtype=np.float64) - ego_pose[:2])))
-            for a, m in metas_t.items()
-            if a != ego
-        }
-        near = sorted((a for a, r in dist.items() if r <= d.comm_range), key=lambda a: (dist[a], a))
-        members = [ego] + near[: d.max_agents - 1]
+        members = self._members(scn, t, ego, metas_t, wild)
         if len(members) == 1:
             self.stats["no_neighbour"] += 1
             log.debug("%s/%s frame %d: ego %d has no neighbour in range", scn.split, scn.name, t, ego)
@@ -351,12 +410,7 @@ class CoopDataset:
             ta = t if is_ego else max(t - delay, 0)
             meta = metas_t[a] if ta == t else self._meta(scn, a, ta)
             true_pose = np.asarray(meta["lidar_pose"], dtype=np.float64)
-            pose = true_pose.copy()
-            if not is_ego and wild.noisy:
-                g = draw_rng(wild.seed, scn.name, t, a, PURPOSE_NOISE)
-                pose[0] += g.normal(0.0, wild.pose_noise_xy)
-                pose[1] += g.normal(0.0, wild.pose_noise_xy)
-                pose[4] += g.normal(0.0, wild.pose_noise_yaw)
+            pose = true_pose.copy() if is_ego else self._transmitted_pose(scn, t, a, metas_t, wild)
             agents.append(AgentFrame(a, a < 0, self._points(scn, a, ta), pose, true_pose, t - ta))
         self.stats["dropped_messages"] += len(dropped)
 

@@ -37,11 +37,17 @@ def save_checkpoint(path, *, model, cfg: Config, optimizer=None, step: int = 0, 
     return path
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """Loads with ``weights_only=True`` (no arbitrary code from pickles)."""
+def load_checkpoint(path, map_location="cpu", prefer: str = "best") -> dict:
+    """Loads with ``weights_only=True`` (no arbitrary code from pickles).
+
+    A run folder resolves to ``best.pt`` (selected by validation) with ``prefer="best"``, the
+    evaluation default, or to ``latest.pt`` (the newest complete state) with ``prefer="latest"``,
+    which is what resuming needs; either falls back to the other file when it is absent.
+    """
     path = Path(path)
     if path.is_dir():
-        for name in ("best.pt", "latest.pt"):
+        order = ("latest.pt", "best.pt") if prefer == "latest" else ("best.pt", "latest.pt")
+        for name in order:
             if (path / name).is_file():
                 path = path / name
                 break
@@ -81,3 +87,17 @@ def load_model_state(model, ckpt: dict) -> None:
             parts.append("shape mismatch for " + ", ".join(f"{k} {tuple(theirs[k].shape)} vs {tuple(own[k].shape)}" for k in shape[:4]))
         raise CheckpointError(f"{ckpt.get('path', 'checkpoint')}: does not fit this model's configuration: " + "; ".join(parts))
     net.load_state_dict(theirs, strict=True)
+
+
+def init_from_checkpoint(model, path) -> tuple[list, list]:
+    """Warm start: copies every weight of the checkpoint at ``path`` whose name and shape match
+    a weight of ``model`` (e.g. a trained Model 3 into World4V2X: encoder, SOM, head); the rest
+    keeps its initialisation. Returns (loaded names, model names left as initialised)."""
+    ck = load_checkpoint(path, prefer="latest")
+    net = model.module if hasattr(model, "module") else model
+    own = net.state_dict()
+    take = {k: v for k, v in ck["model"].items() if k in own and own[k].shape == v.shape}
+    if not take:
+        raise CheckpointError(f"{ck['path']}: train.init_from: no weight of this checkpoint fits the model")
+    net.load_state_dict(take, strict=False)
+    return sorted(take), sorted(set(own) - set(take))

@@ -8,13 +8,14 @@ import logging
 import time
 from pathlib import Path
 
+import torch
 
 from ..config import Config, config_from_dict, config_to_dict, load_config, merge_dicts, parse_overrides
 from ..eval import ap_table, method_table
 from ..models import build_model
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
 from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
-from .train import default_device, train
+from .train import default_device, to_memory_format, train
 
 log = logging.getLogger(__name__)
 
@@ -24,19 +25,49 @@ DEMO_METHODS = {"world4v2x": ("demo", []), "framewise": ("demo_framewise", []), 
 NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
 
 
+# what may change on a trained checkpoint: the setting it is evaluated in, the protocol, the
+# post-processing, how it runs. Anything else (voxel size, ranges of the grid, channels, the
+# stages ...) changes what the weights mean and is refused.
+EVAL_OVERRIDABLE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
+                    "data.use_cache", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
+                    "train.num_workers")
+
+
+def _flat_keys(d: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.extend(_flat_keys(v, key + ".") if isinstance(v, dict) else [key])
+    return out
+
+
+def check_eval_overrides(overrides: list[str], where: str) -> dict:
+    """Parses ``key=value`` overrides for a trained model; refuses the keys that would change
+    what its weights mean (naming them and listing what is allowed)."""
+    parsed = parse_overrides(overrides)
+    bad = [k for k in _flat_keys(parsed) if not any(k == a or (a.endswith(".") and k.startswith(a)) for a in EVAL_OVERRIDABLE)]
+    if bad:
+        from ..config import ConfigError
+
+        raise ConfigError(f"{where}: override(s) {', '.join(bad)} would change what the trained weights mean; on a "
+                          f"checkpoint only these may change: {', '.join(a + '*' if a.endswith('.') else a for a in EVAL_OVERRIDABLE)}")
+    return parsed
+
+
 def load_trained(path, overrides: list[str] | None = None, data_root: str | None = None, device=None):
     """Checkpoint (file or run folder) -> (model on ``device``, its config with overrides applied)."""
     ck = load_checkpoint(path, map_location="cpu")
     cfg = checkpoint_config(ck)
     raw = config_to_dict(cfg)
     if overrides:
-        raw = merge_dicts(raw, parse_overrides(overrides))
+        raw = merge_dicts(raw, check_eval_overrides(overrides, f"{ck['path']} + command line"))
     if data_root is not None:
         raw["data"]["root"] = str(data_root)
     cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
     model = build_model(cfg)
     load_model_state(model, ck)
-    model.to(device or default_device()).eval()
+    dev = torch.device(device) if device is not None else default_device()
+    to_memory_format(model.to(dev), cfg, dev).eval()
     return model, cfg, ck
 
 
@@ -55,7 +86,9 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
         if vis is not None:
             vis.save(out, f"{cfg.name}_{setting}")
     write_json(all_res, out / "results.json")
-    md = [f"# {cfg.name} on {data} ({split})\n"]
+    md = [f"# {cfg.name} on {data} ({split})\n", f"Protocol: `data.protocol={cfg.data.protocol}` "
+          f"(test ego: {all_res[settings[0]]['protocol']['test_ego']}; at most {cfg.data.max_agents} agents, "
+          f"{cfg.data.comm_range:g} m).\n"]
     for setting, r in all_res.items():
         md.append(ap_table(r, f"{setting}"))
         md.append(_extras_line(r))
@@ -73,23 +106,38 @@ def _extras_line(r: dict) -> str:
             f"(log2 bytes {c['log2_bytes']:.1f}); latency {lat['median']:.1f} ms/frame (median)\n")
 
 
+def agents_in_ego_frame(fin) -> list:
+    """[(x, y, "ego"|"CAV"|"RSU", id)] of a frame's agents at their transmitted poses, ego frame."""
+    from ..geometry import relative_transform
+
+    out = []
+    for k, (pose, rsu, aid) in enumerate(zip(fin.poses, fin.is_rsu, fin.agent_ids)):
+        t = relative_transform(pose, fin.poses[0])
+        out.append((float(t[0, 3]), float(t[1, 3]), "ego" if k == 0 else ("RSU" if rsu else "CAV"), aid))
+    return out
+
+
 class _VisCollector:
     """Keeps a few consecutive frames of the first scenario for the figures."""
 
     def __init__(self, cfg: Config, start: int = 4, count: int = 4):
         self.cfg, self.start, self.count = cfg, start, count
         self.rows, self.maps, self.scenario = [], None, None
+        self.map_agents, self.map_gt = [], None
 
     def __call__(self, fin, out, boxes, scores):
         if self.scenario is None:
             self.scenario = fin.scenario
         if fin.scenario != self.scenario or not self.start <= fin.frame < self.start + self.count:
             return
-        self.rows.append((fin.gt_boxes, boxes, f"frame {fin.frame}"))
+        agents = agents_in_ego_frame(fin)
+        self.rows.append({"gt": fin.gt_boxes, "pred": boxes, "scores": scores, "title": f"frame {fin.frame}",
+                          "agents": agents})
         if self.maps is None:
             self.maps = {"observability M^": out.m_hat[0, 0].cpu().numpy()}
             if out.belief is not None:
                 self.maps["temporal belief |h| (mean over channels)"] = out.belief[0].abs().mean(0).cpu().numpy()
+            self.map_agents, self.map_gt = agents, fin.gt_boxes
 
     def save(self, out: Path, tag: str):
         from ..viz import plot_detection_sequence, plot_maps
@@ -97,7 +145,7 @@ class _VisCollector:
         if self.rows:
             plot_detection_sequence([(tag, self.rows)], out / f"{tag}_detections.png", self.cfg.data.eval_range)
         if self.maps:
-            plot_maps(self.maps, out / f"{tag}_maps.png", self.cfg.data.lidar_range)
+            plot_maps(self.maps, out / f"{tag}_maps.png", self.cfg.data.lidar_range, self.map_agents, self.map_gt)
 
 
 # ----------------------------------------------------------------------------------------------

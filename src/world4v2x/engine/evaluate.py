@@ -77,7 +77,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
 
 def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
     """The content of results.json: AP (both orders), stability, communication, latency, context."""
-    res = evaluate(run["frames"])
+    res = evaluate(run["frames"], per_scenario=True)
     lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)
     return {
         **res,
@@ -89,6 +89,9 @@ def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_des
         "frames": len(run["frames"]),
         "setting": dataclasses.asdict(wild) | {"delay_frames": wild.delay_frames},
         "eval_range": list(cfg.data.eval_range),
+        "protocol": {"name": cfg.data.protocol, "max_agents": cfg.data.max_agents, "comm_range_m": cfg.data.comm_range,
+                     "test_ego": ("first agent of OpenCOOD's string order of the folder names" if cfg.data.protocol == "opencood"
+                                  else "smallest CAV id")},
         "ap_orders": {"local": "per-frame lists concatenated in frame order (OpenCOOD default, OPV2V paper)",
                       "global": "all detections of the split sorted by score (standard)"},
         "model": model_desc,

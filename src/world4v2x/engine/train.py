@@ -22,7 +22,9 @@ from ..data import ClipDataset, CoopDataset, DatasetError, collate_clips
 from ..losses import detection_loss
 from ..models import build_model
 from ..models.heads import batch_targets
-from .checkpoint import load_checkpoint, load_model_state, save_checkpoint
+from ..precision import describe as describe_precision
+from ..precision import autocast, full_precision, use_bf16
+from .checkpoint import CheckpointError, init_from_checkpoint, load_checkpoint, load_model_state, save_checkpoint
 from .evaluate import results_dict, run_stream, wild_for, describe_model, write_json
 
 log = logging.getLogger(__name__)
@@ -51,13 +53,24 @@ class ClipObjective(nn.Module):
 
     def forward(self, steps: list) -> dict:
         cfg, net = self.cfg, self.model
+        dev = steps[0].pillars.device
+        # one autocast region over the clip: bf16 weight casts are made once per clip, not per frame
+        with autocast(use_bf16(cfg.compute.precision, dev), dev):
+            return self._clip(steps, lambda: full_precision(dev))
+
+    def _clip(self, steps: list, fp32) -> dict:
+        cfg, net = self.cfg, self.model
         state, terms = None, {}
         for batch in steps:
             out = net(batch, state)
             state = out.state
-            tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
-                               cfg.model.head.min_overlap, cfg.model.head.min_radius)
-            loss = detection_loss(out.maps, tg, **dataclasses.asdict(cfg.loss))
+            with fp32():  # the loss in fp32
+                tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
+                                   cfg.model.head.min_overlap, cfg.model.head.min_radius)
+                loss = detection_loss(out.maps, tg, **dataclasses.asdict(cfg.loss))
+            if out.denoise_loss is not None:
+                loss["denoise"] = cfg.model.cdr.denoise_loss_weight * out.denoise_loss
+                loss["total"] = loss["total"] + loss["denoise"]
             for k, v in loss.items():
                 terms[k] = terms.get(k, 0.0) + v / len(steps)
         return terms
@@ -76,6 +89,13 @@ def _dist_setup():
     if dev is not None:
         torch.cuda.set_device(dev)
     return dist.get_rank(), world, dev
+
+
+def to_memory_format(model: nn.Module, cfg: Config, device: torch.device) -> nn.Module:
+    """Channels-last conv weights when the model runs in bf16 with ``compute.channels_last``."""
+    if cfg.compute.channels_last and use_bf16(cfg.compute.precision, device):
+        model.to(memory_format=torch.channels_last)
+    return model
 
 
 def default_device() -> torch.device:
@@ -107,11 +127,21 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     torch.manual_seed(cfg.train.seed)
 
     model = build_model(cfg).to(device)
+    if cfg.train.init_from and not resume:
+        loaded, fresh = init_from_checkpoint(model, cfg.train.init_from)
+        log.info("warm start from %s: %d weights loaded, %d initialised (%s)", cfg.train.init_from, len(loaded),
+                 len(fresh), ", ".join(sorted({k.split(".")[0] for k in fresh})) or "none")
+    to_memory_format(model, cfg, device)
+    log.info("precision %s on %s", describe_precision(cfg.compute.precision, device), device)
     objective = ClipObjective(model, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     step, best = 0, None
     if resume:
-        ck = load_checkpoint(resume, map_location=device)
+        ck = load_checkpoint(resume, map_location=device, prefer="latest")
+        if ck.get("optimizer") is None:
+            raise CheckpointError(f"{ck['path']}: holds no optimiser state (an exported / shipped checkpoint) and "
+                                  "cannot be resumed; to fine-tune from it, start a new run with "
+                                  f"train.init_from={ck['path']}")
         load_model_state(model, ck)
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], ck["best"]

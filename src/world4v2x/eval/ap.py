@@ -110,26 +110,49 @@ def voc_ap(tp: np.ndarray, num_gt: int) -> float:
     return float(np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx]))
 
 
-def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS) -> dict:
+def ap_from_matches(scores: np.ndarray, tp: np.ndarray, num_gt: int, thresholds) -> dict:
+    """AP in both orders from detections already in local order (per frame by score, frames in
+    order): ``scores`` (N,), ``tp`` (len(thresholds), N) bool. ``global`` re-sorts by score (stable)."""
+    g = np.argsort(-scores, kind="stable")
+    return {f"{t:g}": {"local": voc_ap(tp[k], num_gt), "global": voc_ap(tp[k][g], num_gt)} for k, t in enumerate(thresholds)}
+
+
+def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS, per_scenario: bool = False) -> dict:
     """AP of a split in both orders.
 
     ``frames``: list of dicts with ``pred_boxes`` (N, 7), ``pred_scores`` (N,), ``gt_boxes``
     (M, 7), boxes (x, y, z, dx, dy, dz, yaw) in the ego frame. Inputs are not mutated. Returns
     ``{"ap": {"0.3": {"local": .., "global": ..}, ...}, "num_gt": .., "num_pred": ..}``.
+
+    ``per_scenario`` (frames carry a ``scenario`` key): also ``per_scenario``, for each scenario
+    its AP, GT count and its match records ``scores`` / ``tp`` (local order, one 0/1 list per
+    threshold), from which the AP of any multiset of scenarios follows exactly (the paired
+    bootstrap of ``world4v2x compare``).
     """
     data = check_frames(frames)
     thr = tuple(float(t) for t in iou_thresholds)
-    tps, scores = [], []
+    tps, scores, scn = [], [], []
     num_gt = 0
-    for pb, ps, gt in data:
+    for i, (pb, ps, gt) in enumerate(data):
         order, tp = match_frame(pb, ps, gt, thr)
         tps.append(tp)
         scores.append(ps[order])
         num_gt += len(gt)
+        scn.append((str(frames[i].get("scenario", "")), len(gt)))
     tp_local = np.concatenate(tps, axis=1) if tps else np.zeros((len(thr), 0), bool)
     all_scores = np.concatenate(scores) if scores else np.zeros(0)
-    g = np.argsort(-all_scores, kind="stable")
-    ap = {}
-    for k, t in enumerate(thr):
-        ap[f"{t:g}"] = {"local": voc_ap(tp_local[k], num_gt), "global": voc_ap(tp_local[k][g], num_gt)}
-    return {"ap": ap, "num_gt": int(num_gt), "num_pred": int(len(all_scores))}
+    out = {"ap": ap_from_matches(all_scores, tp_local, num_gt, thr), "num_gt": int(num_gt), "num_pred": int(len(all_scores))}
+    if per_scenario:
+        per: dict = {}
+        for (name, ngt), sc, tp in zip(scn, scores, tps):
+            rec = per.setdefault(name, {"num_gt": 0, "scores": [], "tp": [[] for _ in thr]})
+            rec["num_gt"] += ngt
+            rec["scores"].extend(np.round(sc, 6).tolist())
+            for k in range(len(thr)):
+                rec["tp"][k].extend(tp[k].astype(int).tolist())
+        for rec in per.values():
+            rec["ap"] = ap_from_matches(np.asarray(rec["scores"]), np.asarray(rec["tp"], dtype=bool).reshape(len(thr), -1),
+                                        rec["num_gt"], thr)
+        out["thresholds"] = [f"{t:g}" for t in thr]
+        out["per_scenario"] = per
+    return out

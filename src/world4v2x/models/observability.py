@@ -33,6 +33,6 @@ class SpatialObservabilityMask(nn.Module):
         if not self.enabled:
             ones = x.new_ones((x.shape[0], 1, *x.shape[-2:]))
             return x, ones, ones
-        c = torch.sigmoid(self.conv(x))
+        c = torch.sigmoid(self.conv(x).float())  # the normalisation S(.) in fp32 (also under bf16)
         m = normalise_and_scale(c, self.m_min)
         return x * m, m, c

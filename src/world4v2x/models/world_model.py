@@ -18,12 +18,13 @@ from ..config import Config
 from ..data.batch import CoopBatch, split_by_agent
 from ..eval.comm import message_bytes
 from ..geometry.warp import warp_bev, warp_with_validity
+from ..precision import autocast, full_precision, use_bf16
 from .encoder import PointPillars
 from .fusion import build_fusion
 from .heads import BEVGrid, CenterPointHead
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
-from .refine import ConditionalDenoiser, DDIMScheduler
+from .refine import DDIMScheduler, build_denoiser
 
 
 class StageTimer:
@@ -81,6 +82,8 @@ class ModelOutput:
     recon: torch.Tensor  # (B, D, H, W) what the head saw: F(t) (or X^ without CDR)
     bytes_sent: list  # per sample: bytes all non-ego agents transmitted this frame
     state: WorldState | None  # None for models without memory (TCE off)
+    # training only, with model.cdr.denoise_loss_weight > 0: the denoising loss of this frame
+    denoise_loss: torch.Tensor | None = None
 
 
 class World4V2X(nn.Module):
@@ -110,52 +113,81 @@ class World4V2X(nn.Module):
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels
+        self.cdr_cfg = m.cdr
         if m.cdr.enabled:
             self.scheduler = DDIMScheduler(m.cdr.steps, m.cdr.alpha_bar_final, m.cdr.schedule)
-            self.denoiser = ConditionalDenoiser(feat_channels=ch, cond_channels=self.cond_channels,
-                                                hidden_channels=m.cdr.hidden_channels, body_layers=m.cdr.body_layers,
-                                                time_embed_dim=m.cdr.time_embed_dim)
+            self.denoiser = build_denoiser(m.cdr.denoiser, feat_channels=ch, cond_channels=self.cond_channels,
+                                           hidden_channels=m.cdr.hidden_channels, body_layers=m.cdr.body_layers,
+                                           levels=m.cdr.unet_levels, time_embed_dim=m.cdr.time_embed_dim)
         else:
             self.scheduler, self.denoiser = None, None
+        # TCE without CDR (the "no CDR" ablation row): the belief reaches the head through a
+        # zero-initialised 1x1 projection added to X^ (starts as Model 3; without it the belief
+        # would be computed and never used)
+        self.belief_to_head = (nn.Conv2d(self.cond_channels, ch, 1) if self.tce is not None and self.denoiser is None
+                               else None)
+        if self.belief_to_head is not None:
+            nn.init.zeros_(self.belief_to_head.weight)
+            nn.init.zeros_(self.belief_to_head.bias)
         self.head = CenterPointHead(in_channels=ch, channels=m.head.channels)
+        self.precision = cfg.compute.precision
+        self.channels_last = cfg.compute.channels_last
         self._state: WorldState | None = None
         self.timer = StageTimer()
 
     # ------------------------------------------------------------------------------------------
     def forward(self, batch: CoopBatch, state: WorldState | None = None) -> ModelOutput:
+        # bf16 autocast over the whole frame when the precision says so (one region, so each
+        # weight is cast once); the warps, the SOM normalisation, the DDIM arithmetic and the
+        # outputs stay fp32 (``full_precision`` regions, ``.float()`` at every stage boundary)
+        dev = batch.pillars.device
+        bf16 = use_bf16(self.precision, dev)
+        with autocast(bf16, dev):
+            return self._forward(batch, state, bf16, lambda: full_precision(dev))
+
+    def _forward(self, batch: CoopBatch, state: WorldState | None, bf16: bool, fp32) -> ModelOutput:
         if self.single:
             batch = ego_only(batch)
         rows = int(batch.record_len.sum())
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
         with self.timer("encoder"):
-            x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows)
+            x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
+                             channels_last=bf16 and self.channels_last).float()
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
         with self.timer("som"):
             x, m, _ = self.som(x)
         # 3. communication: warp X_j and M_j into the ego frame with T(j -> ego)
-        with self.timer("communication"):
+        with self.timer("communication"), fp32():
             xw, mw, valid = self.communicate(x, m, batch)
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
         with self.timer("fusion"):
-            x_hat = self.fusion(xw, valid, batch.record_len)
+            x_hat = self.fusion(xw, valid, batch.record_len).float()
             m_hat = self._max_mask(mw, valid, batch.record_len)
             u_hat = 1.0 - m_hat
         # 5. TCE: warp H(t-1), F(t-1) by the ego motion; h = Phi(H, X^, F); H(t) = ConvGRU(H, h)
         with self.timer("tce"):
             if self.tce is not None:
-                state = self._prepare_state(state, batch, x_hat)
+                with fp32():
+                    state = self._prepare_state(state, batch, x_hat)
                 belief, hidden = self.tce(state.hidden, x_hat, state.recon)
+                belief, hidden = belief.float(), [hl.float() for hl in hidden]
             else:
                 belief = None  # no memory: nothing to carry or warp
         # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
+        denoise_loss = None
         with self.timer("cdr"):
             cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
-            f = self.refine(x_hat, cond, m_hat, u_hat, batch.seeds) if self.denoiser is not None else x_hat
+            if self.denoiser is not None:
+                f, denoise_loss = self.refine(x_hat, cond, m_hat, u_hat, batch.seeds, fp32)
+            elif self.belief_to_head is not None:
+                f = x_hat + self.belief_to_head(belief).float()
+            else:
+                f = x_hat
         # 7. CenterPoint head on F(t)
         with self.timer("head"):
-            maps = self.head(f)
+            maps = {k: v.float() for k, v in self.head(f).items()}
         new_state = WorldState(hidden, f, state.keys) if self.tce is not None else None
-        return ModelOutput(maps, x_hat, m_hat, belief, f, self._bytes(batch, x), new_state)
+        return ModelOutput(maps, x_hat, m_hat, belief, f, self._bytes(batch, x), new_state, denoise_loss)
 
     # ------------------------------------------------------------------------------------------
     def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch):
@@ -201,27 +233,49 @@ class World4V2X(nn.Module):
         recon = warp_bev(state.recon, motion, self.bev_range) * keep
         return WorldState(hidden, recon, keys)
 
-    def refine(self, x_hat, cond, m_hat, u_hat, seeds):
-        """CDR. Training: s ~ U{1..S}, global RNG noise. Inference: s = S, noise seeded per (scene, frame)."""
-        sched = self.scheduler
+    def refine(self, x_hat, cond, m_hat, u_hat, seeds, fp32=None):
+        """CDR. Training: s ~ U{1..S}, global RNG noise. Inference: s = S, noise seeded per (scene,
+        frame), or none with ``cdr.inference_noise: false``. Returns (F_0, denoising loss or None).
+
+        ``cdr.input_scale: rms`` runs the chain on X^ / rms(X^) (per sample) and scales F_0 back.
+        The denoising loss (training, ``denoise_loss_weight > 0``) compares the first step's
+        prediction with the injected noise: mean(M^ (eps_obs - eps)^2 + U^ (eps_occ - eps)^2).
+        """
+        sched, c = self.scheduler, self.cdr_cfg
+        fp32 = fp32 or (lambda: full_precision(x_hat.device))
         if self.training:
             s0 = int(torch.randint(1, sched.num_steps + 1, (1,)).item())
             noise = torch.randn_like(x_hat)
         else:
             s0 = sched.num_steps
-            noise = torch.stack([
-                torch.randn(x_hat.shape[1:], generator=torch.Generator(device=x_hat.device).manual_seed(int(s)),
-                            device=x_hat.device, dtype=x_hat.dtype)
-                for s in seeds.tolist()
-            ])
-        f = sched.add_noise(x_hat, noise, s0)
-        f0 = f
+            if c.inference_noise:
+                noise = torch.stack([
+                    torch.randn(x_hat.shape[1:], generator=torch.Generator(device=x_hat.device).manual_seed(int(s)),
+                                device=x_hat.device, dtype=x_hat.dtype)
+                    for s in seeds.tolist()
+                ])
+            else:
+                noise = torch.zeros_like(x_hat)
+        scale = None
+        x0 = x_hat
+        if c.input_scale == "rms":
+            scale = x_hat.detach().pow(2).mean(dim=(1, 2, 3), keepdim=True).sqrt().clamp(min=1e-6)
+            x0 = x_hat / scale
+        with fp32():
+            f = sched.add_noise(x0, noise, s0)
+        f0, loss = f, None
         for s in sched.set_timesteps(s0):
             step = torch.full((x_hat.shape[0],), s, device=x_hat.device, dtype=torch.long)
-            eps_obs, eps_occ = self.denoiser(f, cond, step)
-            eps = m_hat * eps_obs + u_hat * eps_occ  # eq. 7
-            f, f0 = sched.step(eps, s, f)
-        return f0
+            eps_obs, eps_occ = self.denoiser(f, cond, step)  # the network: bf16 when enabled
+            with fp32():
+                eps_obs, eps_occ = eps_obs.float(), eps_occ.float()
+                if loss is None and self.training and c.denoise_loss_weight > 0:
+                    loss = (m_hat * (eps_obs - noise).pow(2) + u_hat * (eps_occ - noise).pow(2)).mean()
+                eps = m_hat * eps_obs + u_hat * eps_occ  # eq. 7
+                f, f0 = sched.step(eps, s, f)
+        if scale is not None:
+            f0 = f0 * scale
+        return f0, loss
 
     def _bytes(self, batch: CoopBatch, x: torch.Tensor) -> list:
         """Bytes the non-ego agents of each sample send: X_j * M_j, plus M_j when SOM is on."""

@@ -59,7 +59,9 @@ PRESETS = {
         "demo",
         LidarSpec(channels=32, fov_up=2, fov_down=-25, max_range=70, azimuth_steps=720),
         LidarSpec(channels=32, fov_up=0, fov_down=-30, max_range=70, azimuth_steps=720),
-        scenarios={"train": 8, "validate": 1, "test": 3},
+        # test: >= 8 scenarios / 3,000 GT boxes and validation >= 3 scenarios, so that a gain can be
+        # told from noise (paired bootstrap over scenarios) and best.pt means something
+        scenarios={"train": 10, "validate": 3, "test": 8},
         frames=40, cavs=(2, 3), rsus=(0, 1), half_length=110, moving=(22, 32), parked=(6, 10),
         patches=(1, 3), warmup_steps=30,
     ),
@@ -244,8 +246,9 @@ def _job(args):
 
 
 def simulate_dataset(out, preset: str, scenarios: int | None = None, frames: int | None = None, seed: int = 0,
-                     workers: int = 1, progress: bool = True) -> list[dict]:
-    """Writes a whole dataset. ``scenarios`` overrides the train count (validate/test scale with it)."""
+                     workers: int = 1, progress: bool = True, splits=None) -> list[dict]:
+    """Writes a whole dataset. ``scenarios`` overrides the train count (validate/test scale with it);
+    ``splits`` (e.g. ``["test"]``) writes only those splits (same scenarios as a full run)."""
     from tqdm import tqdm
 
     if preset not in PRESETS:
@@ -256,6 +259,11 @@ def simulate_dataset(out, preset: str, scenarios: int | None = None, frames: int
         if scenarios < 1:
             raise ValueError("--scenarios must be >= 1")
         counts = {"train": scenarios, "validate": max(1, scenarios // 4), "test": max(1, scenarios // 4)}
+    if splits is not None:
+        unknown = set(splits) - set(counts)
+        if unknown or not splits:
+            raise ValueError(f"--splits: unknown split(s) {sorted(unknown)} (choose from {', '.join(counts)})")
+        counts = {k: v for k, v in counts.items() if k in splits}
     n_frames = frames if frames is not None else p.frames
     if n_frames < 1:
         raise ValueError("--frames must be >= 1")

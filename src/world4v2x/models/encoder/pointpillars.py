@@ -10,7 +10,11 @@ class PillarVFE(nn.Module):
     """Pillar feature net: decorate points to 10 features, linear + BN + ReLU, max over points.
 
     Features per point: x, y, z, intensity, offsets to the pillar's point mean (3) and to the
-    pillar centre (3). Padding slots are zeroed before and after the linear layer.
+    pillar centre (3). Only the real points go through the linear layer and BatchNorm (the
+    padding slots of the (P, T) layout are never computed), then a scatter-max per pillar: the
+    work scales with the points, not with P x T. BatchNorm statistics are those of the real
+    points (OpenCOOD also counts the zero padding slots; at inference, with running statistics,
+    the two are identical).
     """
 
     def __init__(self, *, out_channels: int = 64, voxel_size=(0.4, 0.4, 4.0), lidar_range=(-140.8, -40, -3, 140.8, 40, 1)):
@@ -24,8 +28,8 @@ class PillarVFE(nn.Module):
     def forward(self, points: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
         """(P, T, 4) points, (P,) counts, (P, 3) (row, iy, ix) -> (P, C) pillar features.
 
-        Outside training the pillars go through in chunks: BatchNorm then uses its running
-        statistics, so the result is the same, and the (P, T, C) temporaries stay small.
+        Outside training the pillars go through in chunks (BatchNorm then uses its running
+        statistics, so the result is the same) to keep the temporaries small.
         """
         p = points.shape[0]
         if p == 0:
@@ -39,9 +43,11 @@ class PillarVFE(nn.Module):
 
     def _pillars(self, points, counts, coords):
         p, t, _ = points.shape
-        mask = (torch.arange(t, device=points.device)[None, :] < counts[:, None]).to(points.dtype)[..., None]
-        xyz = points[..., :3]
-        mean = (xyz * mask).sum(1, keepdim=True) / counts.clamp(min=1).to(points.dtype)[:, None, None]
+        valid = torch.arange(t, device=points.device)[None, :] < counts[:, None]  # (P, T)
+        pillar, slot = valid.nonzero(as_tuple=True)  # real points, pillar-major order
+        pts = points[pillar, slot]  # (N, 4)
+        xyz = pts[:, :3]
+        mean = points[..., :3].masked_fill(~valid[..., None], 0).sum(1) / counts.clamp(min=1).to(points.dtype)[:, None]
         centre = torch.stack(
             [
                 (coords[:, 2].to(points.dtype) + 0.5) * self.voxel[0] + self.origin[0],
@@ -49,23 +55,28 @@ class PillarVFE(nn.Module):
                 torch.full_like(coords[:, 0], 0).to(points.dtype) + self.origin[2] + 0.5 * self.voxel[2],
             ],
             dim=1,
-        )[:, None, :]
-        feats = torch.cat([points, xyz - mean, xyz - centre], dim=-1) * mask
-        x = self.linear(feats)  # (P, T, C)
-        x = self.norm(x.reshape(p * t, -1)).reshape(p, t, -1)
-        # padding slots -> 0 after the ReLU: they can never win the max over real points (>= 0)
-        x = torch.relu(x) * mask
-        return x.max(dim=1).values
+        )
+        feats = torch.cat([pts, xyz - mean[pillar], xyz - centre[pillar]], dim=-1)  # (N, 10)
+        x = torch.relu(self.norm(self.linear(feats)))  # (N, C), >= 0
+        # max over each pillar's points; an empty pillar (count 0) stays 0, as with zero padding
+        out = x.new_zeros((p, x.shape[1]))
+        return out.scatter_reduce(0, pillar[:, None].expand_as(x), x, "amax", include_self=True)
 
 
-def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int) -> torch.Tensor:
-    """(P, C) pillar features at (row, iy, ix) -> (rows, C, ny, nx) canvas (vectorised)."""
+def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int,
+                   channels_last: bool = False) -> torch.Tensor:
+    """(P, C) pillar features at (row, iy, ix) -> (rows, C, ny, nx) canvas (vectorised).
+
+    The canvas is filled as (rows, ny, nx, C): with ``channels_last`` it is returned in that
+    memory layout as it is (no copy), otherwise made contiguous in NCHW.
+    """
     c = feats.shape[1]
     canvas = feats.new_zeros((rows * ny * nx, c))
     if len(feats):
         lin = coords[:, 0] * (ny * nx) + coords[:, 1] * nx + coords[:, 2]
         canvas.index_copy_(0, lin, feats)
-    return canvas.view(rows, ny, nx, c).permute(0, 3, 1, 2).contiguous()
+    bev = canvas.view(rows, ny, nx, c).permute(0, 3, 1, 2)
+    return bev if channels_last else bev.contiguous()
 
 
 def _conv_bn(cin, cout, stride=1):
@@ -119,9 +130,9 @@ class PointPillars(nn.Module):
         self.backbone = BEVBackbone(in_channels=pfn_channels, **backbone)
         self.out_channels = self.backbone.out_channels
 
-    def forward(self, pillars, counts, coords, rows: int) -> torch.Tensor:
+    def forward(self, pillars, counts, coords, rows: int, channels_last: bool = False) -> torch.Tensor:
         feats = self.vfe(pillars, counts, coords)
-        bev = scatter_to_bev(feats, coords, rows, self.nx, self.ny)
+        bev = scatter_to_bev(feats, coords, rows, self.nx, self.ny, channels_last)
         if self.training:
             return self.backbone(bev)
         # inference: one agent at a time keeps the peak memory of the full-resolution maps low

@@ -1,0 +1,134 @@
+"""Training throughput of a recipe, per precision: steps/s and frame-samples/s, JSON.
+
+    python benchmarks/train_speed.py --config demo --data data/demo --json bench_out/train_speed.json
+    python benchmarks/train_speed.py --config demo --precisions fp32 bf16 --steps 20 --device cuda
+    python benchmarks/train_speed.py --baseline-src /tmp/old/src   # also time another checkout, fp32
+
+``--repeats`` runs every variant that many times, interleaved, and keeps each one's fastest run
+(a shared CPU's speed drifts between runs; interleaving keeps the comparison fair).
+
+Each precision runs in its own process on the real training clips of ``--data`` (the loader, the
+clip forward, backward and the optimiser step all counted; validation off). The first
+``--warmup`` steps are not timed. A frame-sample is one agent-set at one time step: a step of
+batch B clips of L frames trains on B x L of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json  # noqa: E402
+
+
+def child(config: str, data: str, precision: str, steps: int, warmup: int, threads: int, device: str,
+          overrides: list[str]) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    from world4v2x.config import load_config
+    from world4v2x.data import ClipDataset, CoopDataset, collate_clips
+    from world4v2x.engine.train import ClipObjective
+    from world4v2x.models import build_model
+    if True:
+        try:
+            from world4v2x.engine.train import to_memory_format
+        except ImportError:
+            to_memory_format = None
+
+    dev = torch.device(device)
+    try:
+        from world4v2x.precision import describe
+    except ImportError:  # a checkout from before the precision setting: fp32 only
+        describe = None
+    prec = [f"compute.precision={precision}"] if describe is not None else []
+    cfg = load_config(config, [f"data.root={data}", *prec, *overrides])
+    torch.manual_seed(0)
+    model = build_model(cfg).to(dev)
+    if describe is not None:
+        model = to_memory_format(model, cfg, dev)
+    obj = ClipObjective(model, cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild)
+    b = cfg.train.batch_size
+    order = [list(range(i, i + b)) for i in range(0, len(clips) - b + 1, b)][: steps + warmup]
+    loader = torch.utils.data.DataLoader(clips, batch_sampler=order, collate_fn=collate_clips,
+                                         num_workers=cfg.train.num_workers)
+    times, t_load, t_prev = [], [], time.perf_counter()
+    model.train()
+    for i, clip in enumerate(loader):
+        t_got = time.perf_counter()
+        clip = [x.to(dev) for x in clip]
+        terms = obj(clip)
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        opt.step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t_end = time.perf_counter()
+        if i >= warmup:
+            times.append(t_end - t_prev)
+            t_load.append(t_got - t_prev)
+        t_prev = t_end
+    n = len(times)
+    sec = sum(times) / max(n, 1)
+    return {"precision": precision, "resolved": describe(precision, dev) if describe else "fp32", "device": str(dev), "steps_timed": n,
+            "s_per_step": sec, "steps_per_s": 1.0 / sec, "frame_samples_per_s": b * cfg.data.clip_length / sec,
+            "load_s_per_step": sum(t_load) / max(n, 1), "batch": b, "clip_length": cfg.data.clip_length,
+            "threads": threads, "config": config, "overrides": overrides,
+            "final_loss": float(terms["total"].detach())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="demo")
+    ap.add_argument("--data", default="data/demo")
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    ap.add_argument("--steps", type=int, default=15)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--baseline-src", default=None, help="another checkout's src/ to time as well (fp32), e.g. main before a change")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("overrides", nargs="*", help="key=value config overrides")
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides)))
+        return
+    variants = [(f"baseline {a.baseline_src}", "fp32", a.baseline_src)] if a.baseline_src else []
+    variants += [(p, p, None) for p in a.precisions]
+    best: dict = {}
+    for _ in range(a.repeats):
+        for label, prec, src in variants:
+            cmd = [sys.executable, __file__, "--child", "--config", a.config, "--data", a.data, "--precisions", prec,
+                   "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
+                   *a.overrides]
+            env = dict(os.environ)
+            if src:
+                env["PYTHONPATH"] = str(Path(src).resolve())
+            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if out.returncode:
+                sys.exit(f"{label}: {out.stderr[-2000:]}")
+            r = json.loads(out.stdout.strip().splitlines()[-1]) | {"precision": label}
+            if label not in best or r["s_per_step"] < best[label]["s_per_step"]:
+                best[label] = r
+    rows = [best[label] for label, _, _ in variants]
+    base = rows[0]["s_per_step"]
+    print(f"| precision | resolved | s/step | steps/s | frame-samples/s | load s/step | speed-up vs {rows[0]['precision']} |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['precision']} | {r['resolved']} | {r['s_per_step']:.3f} | {r['steps_per_s']:.2f} | "
+              f"{r['frame_samples_per_s']:.2f} | {r['load_s_per_step']:.3f} | {base / r['s_per_step']:.2f}x |")
+    write_json(a.json, {"rows": rows})
+
+
+if __name__ == "__main__":
+    main()

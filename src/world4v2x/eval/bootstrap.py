@@ -1,0 +1,76 @@
+"""Paired bootstrap over scenarios: is method A's AP different from method B's, beyond noise?
+
+Both results must come from the same split (the same scenarios). One bootstrap replicate draws
+the split's scenarios with replacement and computes each method's AP over that multiset exactly
+(the per-scenario match records of ``evaluate(..., per_scenario=True)`` concatenated, in the
+method's local order or re-sorted globally), then the difference. The interval is the 2.5 / 97.5
+percentile of the replicates (95 %); the point estimate is the difference on the split itself.
+Scenarios, not frames, are resampled: frames of one scenario are strongly correlated.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .ap import ap_from_matches
+
+
+class CompareError(ValueError):
+    """The two results cannot be compared; the message says why."""
+
+
+def _records(per: dict, names: list, thr_index: int):
+    return [(np.asarray(per[n]["scores"], dtype=np.float64), np.asarray(per[n]["tp"][thr_index], dtype=bool),
+             int(per[n]["num_gt"])) for n in names]
+
+
+def _ap(recs, idx, order: str) -> float:
+    sc = np.concatenate([recs[i][0] for i in idx]) if len(idx) else np.zeros(0)
+    tp = np.concatenate([recs[i][1] for i in idx]) if len(idx) else np.zeros(0, bool)
+    ngt = sum(recs[i][2] for i in idx)
+    return ap_from_matches(sc, tp[None], ngt, (0.5,))["0.5"][order]
+
+
+def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+    """``res_a``/``res_b``: one setting's results (with ``per_scenario``). Returns, per threshold
+    and order, AP of A, AP of B, A - B and its ``level`` interval (AP in %), plus the scenario count."""
+    for name, r in (("A", res_a), ("B", res_b)):
+        if "per_scenario" not in r:
+            raise CompareError(f"results {name} hold no per-scenario records (written before `compare` existed: "
+                               "re-run `world4v2x eval`)")
+    pa, pb = res_a["per_scenario"], res_b["per_scenario"]
+    if set(pa) != set(pb):
+        only = sorted(set(pa) ^ set(pb))[:4]
+        raise CompareError(f"the two results cover different scenarios (e.g. {', '.join(only)}): same split needed")
+    for n in pa:
+        if pa[n]["num_gt"] != pb[n]["num_gt"]:
+            raise CompareError(f"scenario {n}: {pa[n]['num_gt']} vs {pb[n]['num_gt']} GT boxes: not the same ground truth")
+    names = sorted(pa)
+    thr = res_a.get("thresholds") or list(res_a["ap"])
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
+    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "ap": {}}
+    full = np.arange(len(names))
+    for k, t in enumerate(thr):
+        ra, rb = _records(pa, names, k), _records(pb, names, k)
+        out["ap"][t] = {}
+        for order in ("global", "local"):
+            a, b = _ap(ra, full, order), _ap(rb, full, order)
+            d = np.array([_ap(ra, idx, order) - _ap(rb, idx, order) for idx in draws])
+            lo, hi = np.percentile(d, [lo_q, hi_q])
+            out["ap"][t][order] = {"a": 100 * a, "b": 100 * b, "diff": 100 * (a - b), "low": 100 * lo, "high": 100 * hi,
+                                   "excludes_zero": bool(lo > 0 or hi < 0)}
+    return out
+
+
+def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
+    """Markdown table of one setting's comparison."""
+    lines = [f"**{setting}**: A = {label_a}, B = {label_b}; {cmp['scenarios']} scenarios, {cmp['n_boot']} paired "
+             f"bootstrap replicates, {int(100 * cmp['level'])} % interval of A - B (AP %)", "",
+             "| IoU | order | A | B | A - B | interval | excludes 0 |", "|---|---|---|---|---|---|---|"]
+    for t, orders in cmp["ap"].items():
+        for order, v in orders.items():
+            lines.append(f"| {t} | {order} | {v['a']:.2f} | {v['b']:.2f} | {v['diff']:+.2f} | "
+                         f"[{v['low']:+.2f}, {v['high']:+.2f}] | {'yes' if v['excludes_zero'] else 'no'} |")
+    return "\n".join(lines)

@@ -1,0 +1,82 @@
+"""Numerical precision of the network stages: ``fp32``, ``bf16`` or ``auto``.
+
+``bf16`` runs the convolution / linear stages under ``torch.autocast`` (bfloat16), the layout
+``channels_last`` where it pays; what is numerically sensitive stays fp32 and is computed outside
+the autocast region by the callers: the SOM normalisation, the BEV warps, the DDIM arithmetic of
+eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only where the hardware runs
+it fast, detected at run time for the device the inputs live on:
+
+- CPU: the ``amx_bf16`` or ``avx512_bf16`` instruction flags (Linux ``/proc/cpuinfo``); anything
+  else (or no such file) -> fp32, since bf16 emulated on AVX2 is slower than fp32.
+- CUDA: compute capability 8.0 or newer (Ampere, Hopper, ...) with bf16 support.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """True when this CPU advertises AMX-BF16 or AVX512-BF16 (Linux); False otherwise."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+            break
+    return bool({"amx_bf16", "avx512_bf16"} & flags)
+
+
+@functools.lru_cache(maxsize=8)
+def _cuda_fast_bf16(index: int) -> bool:
+    major, _ = torch.cuda.get_device_capability(index)
+    return major >= 8 and torch.cuda.is_bf16_supported()
+
+
+def use_bf16(precision: str, device: torch.device) -> bool:
+    """Whether ``precision`` means bf16 on ``device`` (``auto`` resolved by the hardware)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "fp32":
+        return False
+    if device.type == "cuda":
+        fast = _cuda_fast_bf16(device.index if device.index is not None else torch.cuda.current_device())
+    elif device.type == "cpu":
+        fast = cpu_has_fast_bf16()
+    else:
+        fast = False
+    if precision == "bf16":
+        if not fast:
+            log.debug("bf16 requested on %s without fast bf16 support: running it anyway", device)
+        return device.type in ("cpu", "cuda")
+    return fast
+
+
+def describe(precision: str, device: torch.device) -> str:
+    """``'bf16'`` or ``'fp32'``: what ``precision`` resolves to on ``device``."""
+    return "bf16" if use_bf16(precision, device) else "fp32"
+
+
+def autocast(enabled: bool, device: torch.device):
+    """A bf16 autocast context for ``device`` (a no-op context when not ``enabled``)."""
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def full_precision(device: torch.device):
+    """An fp32 region inside an autocast one (the cast cache of the outer region is kept)."""
+    return torch.autocast(device_type=device.type, enabled=False)

@@ -1,0 +1,194 @@
+"""bf16 / fp32 agreement, the pillar net's scatter form, the CDR levers and the warm start."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from world4v2x import precision
+from world4v2x.config import load_config
+from world4v2x.data import ClipDataset, CoopDataset, collate_clips
+from world4v2x.engine.checkpoint import init_from_checkpoint, save_checkpoint
+from world4v2x.engine.train import ClipObjective
+from world4v2x.models import build_model
+from world4v2x.models.encoder.pointpillars import PillarVFE
+from world4v2x.models.refine import UNetDenoiser
+
+
+@pytest.fixture(scope="module")
+def cfg_of(tiny_data):
+    def make(*extra):
+        return load_config("tiny", [f"data.root={tiny_data}", *extra])
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def steps(cfg_of):
+    cfg = cfg_of()
+    base = CoopDataset(cfg.data, dataclasses.replace(cfg.wild, setting="async"), "train")
+    ds = ClipDataset(base, cfg)
+    return collate_clips([ds[0], ds[1]])
+
+
+def test_auto_precision_follows_the_hardware(monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: False)
+    assert not precision.use_bf16("auto", cpu) and precision.describe("auto", cpu) == "fp32"
+    assert precision.use_bf16("bf16", cpu) and not precision.use_bf16("fp32", cpu)
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+    assert precision.use_bf16("auto", cpu)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        precision.use_bf16("fp16", cpu)
+
+
+def test_bf16_agrees_with_fp32(cfg_of, steps):
+    """Same weights, same input: bf16 autocast outputs within a few % of fp32; the sensitive parts
+    (mask, DDIM arithmetic, outputs) come back in fp32."""
+    torch.manual_seed(0)
+    m32 = build_model(cfg_of("compute.precision=fp32")).eval()
+    m16 = build_model(cfg_of("compute.precision=bf16")).eval()
+    m16.load_state_dict(m32.state_dict())
+    m16.to(memory_format=torch.channels_last)
+    state32 = state16 = None
+    for b in steps:  # a clip: the memory is carried in both
+        o32, o16 = m32(b, state32), m16(b, state16)
+        state32, state16 = o32.state, o16.state
+        for k, v in o32.maps.items():
+            assert o16.maps[k].dtype == torch.float32
+            rel = float((o16.maps[k] - v).detach().norm() / v.detach().norm().clamp(min=1e-6))
+            assert rel < 0.05, (k, rel)
+        assert o16.m_hat.dtype == torch.float32 and o16.recon.dtype == torch.float32
+        assert not torch.equal(o16.maps["heatmap"], o32.maps["heatmap"])  # bf16 really ran
+
+
+def test_bf16_training_step_is_finite(cfg_of, steps):
+    torch.manual_seed(0)
+    cfg = cfg_of("compute.precision=bf16", "model.cdr.denoise_loss_weight=0.5")
+    model = build_model(cfg).train().to(memory_format=torch.channels_last)
+    terms = ClipObjective(model, cfg)(steps)
+    terms["total"].backward()
+    assert all(torch.isfinite(v) for v in terms.values())
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    assert all(p.grad.dtype == torch.float32 for p in model.parameters())
+
+
+def test_pillar_net_scatter_equals_the_padded_formula():
+    torch.manual_seed(0)
+    vfe = PillarVFE(out_channels=16, voxel_size=(0.8, 0.8, 4.0), lidar_range=(-51.2, -25.6, -3.0, 51.2, 25.6, 1.0))
+    for p in (vfe.norm.weight, vfe.norm.bias, vfe.norm.running_mean):
+        p.data.normal_()
+    vfe.norm.running_var.data.uniform_(0.5, 2.0)
+    vfe.eval()
+    n, t = 300, 16
+    counts = torch.randint(0, t + 1, (n,))
+    pts = torch.randn(n, t, 4) * 3
+    pts[torch.arange(t)[None] >= counts[:, None]] = 0
+    coords = torch.stack([torch.zeros(n, dtype=torch.long), torch.randint(0, 64, (n,)), torch.randint(0, 128, (n,))], 1)
+    # the padded (P, T) formula written out: decorate, mask, linear, BN, ReLU, mask, max over T
+    mask = (torch.arange(t)[None] < counts[:, None]).float()[..., None]
+    xyz = pts[..., :3]
+    mean = (xyz * mask).sum(1, keepdim=True) / counts.clamp(min=1).float()[:, None, None]
+    centre = torch.stack([(coords[:, 2] + 0.5) * 0.8 - 51.2, (coords[:, 1] + 0.5) * 0.8 - 25.6,
+                          torch.full((n,), -1.0)], 1)[:, None]
+    feats = torch.cat([pts, xyz - mean, xyz - centre], -1) * mask
+    ref = (torch.relu(vfe.norm(vfe.linear(feats).reshape(n * t, -1)).reshape(n, t, -1)) * mask).max(1).values
+    torch.testing.assert_close(vfe(pts, counts, coords), ref, atol=1e-5, rtol=1e-5)
+    assert bool((vfe(pts, counts, coords)[counts == 0] == 0).all())  # an empty pillar stays 0
+
+
+def test_unet_denoiser_shapes_and_zero_start():
+    net = UNetDenoiser(feat_channels=8, cond_channels=4, hidden_channels=8, levels=3, time_embed_dim=8)
+    f, h, s = torch.randn(2, 8, 16, 32), torch.randn(2, 4, 16, 32), torch.tensor([1, 2])
+    eo, ec = net(f, h, s)
+    assert eo.shape == ec.shape == f.shape
+    assert float(eo.detach().abs().max()) == 0 and float(ec.detach().abs().max()) == 0  # heads start at zero
+    for head in (net.head_obs, net.head_occ):
+        torch.nn.init.normal_(head.weight)
+    eo2, _ = net(f, h * 2, s)
+    assert not torch.allclose(net(f, h, s)[0], eo2)  # the belief reaches the output
+    assert not torch.allclose(net(f, h, s)[0], net(f, h, torch.tensor([2, 1]))[0])  # and the step
+
+
+def test_noise_free_unet_chain_starts_as_identity(cfg_of, steps):
+    """An untrained U-Net predicts no noise: with F_S = sqrt(abar_S) X^ the refinement returns X^,
+    so a warm-started World4V2X begins exactly where its Model 3 stands."""
+    cfg = cfg_of("model.cdr.denoiser=unet", "model.cdr.unet_levels=2", "model.cdr.inference_noise=false")
+    model = build_model(cfg).eval()
+    out = model(steps[0])
+    torch.testing.assert_close(out.recon, out.x_hat, atol=1e-5, rtol=1e-5)
+    noisy = build_model(cfg_of("model.cdr.denoiser=unet", "model.cdr.unet_levels=2")).eval()
+    o2 = noisy(steps[0])
+    assert not torch.allclose(o2.recon, o2.x_hat, atol=1e-3)  # with seeded noise it is not
+
+
+def test_rms_input_scale_keeps_the_feature_scale(cfg_of, steps):
+    cfg = cfg_of("model.cdr.denoiser=unet", "model.cdr.unet_levels=2", "model.cdr.inference_noise=false",
+                 "model.cdr.input_scale=rms")
+    out = build_model(cfg).eval()(steps[0])
+    torch.testing.assert_close(out.recon, out.x_hat, atol=1e-5, rtol=1e-5)  # scaled down and back
+
+
+def test_denoise_loss_enters_the_objective(cfg_of, steps):
+    torch.manual_seed(0)
+    cfg = cfg_of("model.cdr.denoise_loss_weight=0.5", "compute.precision=fp32")
+    model = build_model(cfg).train()
+    terms = ClipObjective(model, cfg)(steps)
+    assert "denoise" in terms and float(terms["denoise"]) > 0
+    det = sum(v for k, v in terms.items() if k not in ("total", "denoise"))
+    torch.testing.assert_close(terms["total"], det + terms["denoise"])
+    plain = ClipObjective(build_model(cfg_of("compute.precision=fp32")).train(), cfg_of())(steps)
+    assert "denoise" not in plain
+
+
+def test_no_cdr_row_lets_the_belief_reach_the_head(cfg_of, steps):
+    cfg = cfg_of("model.cdr.enabled=false", "compute.precision=fp32")
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    assert model.belief_to_head is not None
+    out = model(steps[0])
+    torch.testing.assert_close(out.recon, out.x_hat)  # zero-initialised: starts as Model 3
+    terms = ClipObjective(model, cfg)(steps)
+    terms["total"].backward()
+    assert float(model.belief_to_head.weight.grad.abs().sum()) > 0  # the belief is trained through the head
+    torch.nn.init.normal_(model.belief_to_head.weight)
+    out = model.eval()(steps[0])
+    assert not torch.allclose(out.recon, out.x_hat)
+    fw = build_model(cfg_of("model.cdr.enabled=false", "model.tce.enabled=false"))
+    assert fw.belief_to_head is None
+
+
+def test_framewise_config_is_model3():
+    fw = load_config("demo_framewise").model
+    assert fw.som.enabled and not fw.tce.enabled and not fw.cdr.enabled
+    mx = load_config("demo_maxfuse").model
+    assert not (mx.som.enabled or mx.tce.enabled or mx.cdr.enabled)
+    assert not load_config("demo_no_som").model.som.enabled and not load_config("demo_no_tce").model.tce.enabled
+    assert load_config("demo_single").model.mode == "single"
+
+
+def test_warm_start_copies_matching_weights(cfg_of, tmp_path):
+    src_cfg = cfg_of("model.tce.enabled=false", "model.cdr.enabled=false")
+    torch.manual_seed(1)
+    src = build_model(src_cfg)
+    save_checkpoint(tmp_path / "m3.pt", model=src, cfg=src_cfg)
+    torch.manual_seed(2)
+    full = build_model(cfg_of())
+    loaded, fresh = init_from_checkpoint(full, tmp_path / "m3.pt")
+    own = full.state_dict()
+    for k, v in src.state_dict().items():
+        torch.testing.assert_close(own[k], v, atol=0, rtol=0)
+    assert {k.split(".")[0] for k in loaded} == {"encoder", "som", "head"}
+    assert {k.split(".")[0] for k in fresh} == {"tce", "denoiser"}
+
+
+def test_simulate_writes_only_the_asked_splits(tmp_path):
+    from world4v2x.sim import simulate_dataset
+
+    res = simulate_dataset(tmp_path / "d", "tiny", seed=5, progress=False, splits=["test"])
+    assert {r["scenario"].split("/")[0] for r in res} == {"test"}
+    assert not (tmp_path / "d" / "train").exists()
+    with pytest.raises(ValueError, match="unknown split"):
+        simulate_dataset(tmp_path / "e", "tiny", splits=["tset"], progress=False)
+    np.testing.assert_equal(len(res), 1)
