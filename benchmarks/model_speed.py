@@ -4,11 +4,13 @@
     python benchmarks/model_speed.py --preset demo --json bench_out/model_demo.json
     python benchmarks/model_speed.py --preset opv2v --device cuda --json bench_out/model_opv2v_gpu.json
 
-Each variant runs in its own process (so peak RSS is its own), streaming consecutive synthetic
+Each variant and precision runs in its own process (so peak RSS is its own), streaming consecutive synthetic
 frames (memory carried) under ``torch.no_grad``: (a) ``opv2v``: the full OPV2V grid 704 x 200 with
 OpenCOOD's reference backbone, 5 agents with about 16k pillars each; (b) ``demo``: the demo preset,
 3 agents. Prints a table and writes JSON: one object per variant with total_ms (median per
-frame), peak_rss_mb, params and stages_ms (medians).
+frame, the whole scene with every agent's encoder), ego_side_ms (the ego's own encoder plus
+communication, fusion, TCE, CDR and head: what the ego waits for when every agent encodes its own
+cloud), peak_rss_mb, params and stages_ms (medians).
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ from _common import write_json  # noqa: E402
 
 VARIANTS = {
     "world4v2x": [],
+    "world4v2x_unet": ["model.cdr.denoiser=unet", "model.cdr.hidden_channels=32"],
     "no_som": ["model.som.enabled=false"],
     "no_tce": ["model.tce.enabled=false"],
     "no_cdr": ["model.cdr.enabled=false"],
-    "framewise": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"],
+    "framewise": ["model.tce.enabled=false", "model.cdr.enabled=false"],  # the paper's Model 3
+    "maxfuse": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"],
     "single": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false", "model.mode=single"],
 }
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
@@ -68,7 +72,7 @@ def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
     return collate([fi]).to(device)
 
 
-def child(preset: str, variant: str, device: str, reps: int, threads: int) -> dict:
+def child(preset: str, variant: str, device: str, reps: int, threads: int, precision: str = "fp32") -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -76,9 +80,12 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int) -> di
     from world4v2x.models import build_model
 
     cfg_name, agents, pillars = PRESETS[preset]
-    cfg = load_config(cfg_name, VARIANTS[variant])
+    from world4v2x.engine.train import to_memory_format
+    from world4v2x.precision import autocast, describe, use_bf16
+
+    cfg = load_config(cfg_name, [*VARIANTS[variant], f"compute.precision={precision}"])
     dev = torch.device(device)
-    model = build_model(cfg).to(dev).eval()
+    model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
     frames = [synthetic_batch(cfg, agents, pillars, f, dev) for f in range(reps + 1)]
     model.reset()
     model.timer.enabled = True
@@ -94,8 +101,25 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int) -> di
             if i > 0:  # the first frame warms up
                 totals.append(1000.0 * (time.perf_counter() - t0))
     stages = {k: statistics.median(v[1:]) for k, v in model.timer.times.items()}
+    # ego-side latency: in a deployment every agent runs its own encoder in parallel, so the ego
+    # waits for its own encoder plus the rest (communication, fusion, TCE, CDR, head)
+    b = frames[-1]
+    ego = b.pillar_coords[:, 0] == 0
+    ego_enc = []
+    bf16 = use_bf16(cfg.compute.precision, dev)
+    with torch.no_grad(), autocast(bf16, dev):
+        for _ in range(max(3, reps)):
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            model.encoder(b.pillars[ego], b.pillar_counts[ego], b.pillar_coords[ego], 1, channels_last=bf16 and cfg.compute.channels_last)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            ego_enc.append(1000.0 * (time.perf_counter() - t0))
+    ego_ms = statistics.median(ego_enc) + sum(v for k, v in stages.items() if k != "encoder")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    out = {"total_ms": statistics.median(totals), "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()),
+    out = {"total_ms": statistics.median(totals), "ego_side_ms": ego_ms, "precision": describe(precision, dev),
+           "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()),
            "stages_ms": stages, "frames": len(totals), "agents": agents, "pillars_per_agent": pillars,
            "grid": list(cfg.grid_size[:2]), "bev": list(cfg.bev_shape), "cdr_steps": cfg.model.cdr.steps,
            "device": device, "threads": threads}
@@ -114,27 +138,29 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=None, help="timed frames (default 3 for opv2v, 10 for demo)")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16, auto")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     reps = a.reps or (3 if a.preset == "opv2v" else 10)
     if a.child:
-        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads)))
+        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions)))
         return 0
     res = {}
     for v in a.variants.split(","):
-        r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
-                            "--threads", str(a.threads), "--child", v], capture_output=True, text=True,
-                           env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
-        if r.returncode != 0:
-            print(r.stderr, file=sys.stderr)
-            return 1
-        res[v] = json.loads(r.stdout.strip().splitlines()[-1])
+        for prec in a.precisions.split(","):
+            r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
+                                "--threads", str(a.threads), "--precisions", prec, "--child", v], capture_output=True,
+                               text=True, env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
+            if r.returncode != 0:
+                print(r.stderr, file=sys.stderr)
+                return 1
+            res[f"{v} ({prec})"] = json.loads(r.stdout.strip().splitlines()[-1])
     stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=["encoder", "som", "communication", "fusion", "tce", "cdr", "head"].index)
     print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
-    print("| variant | total ms | peak RSS MB | params | " + " | ".join(stages) + " |")
-    print("|---" * (4 + len(stages)) + "|")
+    print("| variant | whole scene ms | ego-side ms | peak RSS MB | params | " + " | ".join(stages) + " |")
+    print("|---" * (5 + len(stages)) + "|")
     for v, r in res.items():
-        print(f"| {v} | {r['total_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.2f} M | "
+        print(f"| {v} | {r['total_ms']:.0f} | {r['ego_side_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.2f} M | "
               + " | ".join(f"{r['stages_ms'].get(s, 0):.0f}" for s in stages) + " |")
     write_json(a.json, res)
     return 0

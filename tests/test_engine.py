@@ -127,18 +127,38 @@ def test_streaming_detector_python_use(tiny_data, tmp_path):
 
 
 def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
-    from world4v2x.engine.demo import run_demo
+    from world4v2x.engine.demo import TrainStep, run_demo
 
-    (tiny_data / ".world4v2x-demo-complete").write_text("{}")  # the fixture is already simulated
-    off = ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"]
-    methods = {"world4v2x": ("tiny", []), "framewise": ("tiny", off), "single": ("tiny", off + ["model.mode=single"])}
-    report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, methods=methods,
+    marker = tiny_data / ".world4v2x-demo-complete"
+    marker.write_text(json.dumps({"splits": ["train", "validate", "test"]}))  # the fixture is already simulated
+    off = ("model.tce.enabled=false", "model.cdr.enabled=false")
+    rows = {"world4v2x": ("tiny", "full"), "framewise": ("tiny", "Model 3"), "single": ("tiny", "single"),
+            "no_tce": ("tiny", "never trained")}
+    recipe = [TrainStep("framewise_pre", "tiny", off),
+              TrainStep("world4v2x", "tiny", (), "framewise_pre"),
+              TrainStep("framewise", "tiny", off, "framewise_pre"),
+              TrainStep("single", "tiny", off + ("model.mode=single", "model.som.enabled=false"))]
+    report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, rows=rows, recipe=recipe, train_models=True,
                       overrides=["train.max_steps=2", "train.eval_every=0"])
     text = report.read_text()
     assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
-    assert "global sort" in text and "local sort" in text
+    assert "global sort" in text and "local sort" in text and "Not available" in text and "no_tce" in text
+    assert "paired bootstrap" in text and "| framewise | Model 3 |" in text
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["results"]["world4v2x"]) == {"sync", "async"}
+    assert set(res["comparisons_vs_world4v2x"]) == {"framewise", "single"}
     assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2, 0.4, 0.6]
     for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png"):
         assert (tmp_path / "demo" / fig).stat().st_size > 5000
+    # the fine-tuned rows really started from the pre-trained Model 3
+    pre = load_checkpoint(tmp_path / "demo" / "framewise_pre" / "latest.pt")
+    ft_cfg = load_checkpoint(tmp_path / "demo" / "world4v2x" / "latest.pt")["config"]
+    assert ft_cfg["train"]["init_from"].endswith("framewise_pre/latest.pt") and pre["step"] == 2
+    # the default (no --train) evaluates shipped checkpoints found in a folder, listing the absent ones
+    ship = tmp_path / "ship"
+    ship.mkdir()
+    for n in ("world4v2x", "single"):
+        (ship / f"{n}.pt").write_bytes((tmp_path / "demo" / n / "latest.pt").read_bytes())
+    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship)
+    text = report.read_text()
+    assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]

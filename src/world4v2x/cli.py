@@ -136,7 +136,7 @@ def _cmd_compare(a) -> int:
 def _cmd_demo(a) -> int:
     from .engine.demo import run_demo
 
-    run_demo(out=a.out, data=a.data, pretrained=a.pretrained, progress=not a.quiet, workers=a.workers)
+    run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers)
     return 0
 
 
@@ -206,10 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, help="also write the comparison here")
     s.set_defaults(fn=_cmd_compare)
 
-    s = sub.add_parser("demo", help="the main job: simulate, train 3 models, evaluate sync/async, write report.md")
+    s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--data", default="data/demo")
-    s.add_argument("--pretrained", action="store_true", help="use checkpoints/demo/*.pt instead of training")
+    s.add_argument("--train", action="store_true", help="train the recipe from scratch instead of evaluating the shipped "
+                                                        "checkpoints/demo/*.pt (about 15 min on 2 CPU cores)")
+    s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     s.add_argument("--workers", type=int, default=2, help="simulator processes")
     s.set_defaults(fn=_cmd_demo)
     return p

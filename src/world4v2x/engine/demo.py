@@ -20,8 +20,6 @@ from .train import default_device, to_memory_format, train
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[3]
-# method -> (shipped config, overrides); the baselines are thin configs over the same model
-DEMO_METHODS = {"world4v2x": ("demo", []), "framewise": ("demo_framewise", []), "single": ("demo_single", [])}
 NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
 
 
@@ -152,48 +150,105 @@ class _VisCollector:
 # the main job
 # ----------------------------------------------------------------------------------------------
 
+# The rows of the report, in the paper's order: name -> (config, what the row is). The shipped
+# checkpoints are checkpoints/demo/<name>.pt.
+DEMO_ROWS = {
+    "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
+    "no_som": ("demo_no_som", "Model 1: no SOM"),
+    "no_tce": ("demo_no_tce", "Model 2: no TCE"),
+    "framewise": ("demo_framewise", "Model 3: SOM + max fusion (frame-wise)"),
+    "maxfuse": ("demo_maxfuse", "max fusion, no SOM (F-Cooper-style)"),
+    "single": ("demo_single", "single agent (no communication)"),
+}
 
-def _ensure_data(data: Path, preset: str, workers: int, progress: bool) -> None:
-    """Simulates (seed 0) and caches the dataset once; a marker file says it is complete."""
+
+@dataclasses.dataclass
+class TrainStep:
+    """One training of the recipe: ``name`` (its run folder), its config, overrides, and the
+    earlier step whose weights it starts from (``train.init_from``), or None."""
+
+    name: str
+    config: str
+    overrides: tuple = ()
+    init_from: str | None = None
+
+
+def demo_recipe(pre_epochs: int = 3, ft_epochs: int = 2, ft_lr: float = 5e-4) -> list[TrainStep]:
+    """The training recipe of the demo rows (checkpoints/demo/README.md): a frame-wise Model 3 is
+    trained first; every cooperative row is then fine-tuned from it for the same number of steps
+    at the same learning rate, Model 3 itself included, so that rows differ only by their method
+    and no row sees more training than another. Single-agent detection trains on its own for the
+    same total length. ``demo --train`` uses a short version; the shipped checkpoints a longer one."""
+    ft = (f"train.epochs={ft_epochs}", f"train.lr={ft_lr}")
+    steps = [TrainStep("framewise_pre", "demo_framewise", (f"train.epochs={pre_epochs}",))]
+    for name in ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse"):
+        steps.append(TrainStep(name, DEMO_ROWS[name][0], ft, "framewise_pre"))
+    steps.append(TrainStep("single", "demo_single", (f"train.epochs={pre_epochs + ft_epochs}",)))
+    return steps
+
+
+def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=("train", "validate", "test")) -> None:
+    """Simulates (seed 0) and caches the splits not yet there; a marker file lists what is complete."""
     from ..data import prepare_cache
     from ..sim import simulate_dataset
 
     marker = data / ".world4v2x-demo-complete"
+    have = []
     if marker.is_file():
+        try:
+            have = json.loads(marker.read_text()).get("splits", ["train", "validate", "test"])
+        except json.JSONDecodeError:
+            have = []
+    todo = [s for s in splits if s not in have]
+    if not todo:
         log.info("using the simulated dataset in %s", data)
         return
     t = time.time()
-    simulate_dataset(data, preset, seed=0, workers=workers, progress=progress)
-    prepare_cache(data, progress=progress)
-    marker.write_text(json.dumps({"preset": preset, "seed": 0, "seconds": time.time() - t}))
+    simulate_dataset(data, preset, seed=0, workers=workers, progress=progress, splits=todo)
+    prepare_cache(data, splits=tuple(todo), progress=progress)
+    marker.write_text(json.dumps({"preset": preset, "seed": 0, "splits": sorted(set(have) | set(todo)),
+                                  "seconds": time.time() - t}))
 
 
-def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True, workers=2, methods=None,
-             overrides=(), preset="demo") -> Path:
-    """Simulate -> train (or load) World4V2X, frame-wise, single -> evaluate -> report.md.
+def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
+             recipe=None, overrides=(), preset="demo", checkpoints_dir=None) -> Path:
+    """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
+    ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
+    bootstrap over the test scenarios, write report.md with the figures.
 
-    ``methods`` / ``overrides`` / ``preset`` exist for tests (smaller configs, fewer steps).
+    ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` exist for tests.
     """
     t0 = time.time()
     out, data = Path(out), Path(data)
     out.mkdir(parents=True, exist_ok=True)
-    methods = methods or DEMO_METHODS
-    _ensure_data(data, preset, workers, progress)
+    rows = rows or DEMO_ROWS
+    _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",))
     timings = {"simulate_and_cache_s": time.time() - t0}
-    ckpts = {}
-    for name, (cfg_name, extra) in methods.items():
-        if pretrained:
-            ck = REPO / "checkpoints" / "demo" / f"{name}.pt"
-            if not ck.is_file():
-                raise FileNotFoundError(f"{ck}: no shipped checkpoint; run the demo without --pretrained")
-            ckpts[name] = ck
-            continue
-        cfg = load_config(cfg_name, [f"data.root={data}", *extra, *overrides])
-        t = time.time()
-        info = train(cfg, out / name, progress=progress)
-        timings[f"train_{name}_s"] = time.time() - t
-        ckpts[name] = out / name / "latest.pt"
-        log.info("%s: %d steps in %.1f min", name, info["steps"], info["minutes"])
+    ckpts, missing = {}, []
+    if train_models:
+        runs = {}
+        for st in recipe or demo_recipe():
+            extra = [f"data.root={data}", *st.overrides, *overrides]
+            if st.init_from:
+                extra.append(f"train.init_from={runs[st.init_from]}")
+            cfg = load_config(st.config, extra)
+            t = time.time()
+            info = train(cfg, out / st.name, progress=progress)
+            timings[f"train_{st.name}_s"] = time.time() - t
+            runs[st.name] = out / st.name / "latest.pt"
+            log.info("%s: %d steps in %.1f min", st.name, info["steps"], info["minutes"])
+        ckpts = {name: runs[name] for name in rows if name in runs}
+        missing = [name for name in rows if name not in runs]
+    else:
+        shipped = Path(checkpoints_dir) if checkpoints_dir else REPO / "checkpoints" / "demo"
+        for name in rows:
+            ck = shipped / f"{name}.pt"
+            if ck.is_file():
+                ckpts[name] = ck
+            else:
+                missing.append(name)
+        if not ckpts:
+            raise FileNotFoundError(f"{shipped}: no shipped checkpoint of {', '.join(rows)}; run `world4v2x demo --train`")
 
     results, curves, vis_rows, maps, fig_cfg = {}, {}, [], None, None
     t = time.time()
@@ -205,10 +260,10 @@ def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True,
             collect = _VisCollector(cfg) if setting == "async" else None
             run = run_stream(model, cfg, "test", wild_for(cfg, setting), progress=progress, keep_outputs=collect)
             results[name][setting] = results_dict(run, cfg, wild_for(cfg, setting), "test", describe_model(model, cfg, ck))
-            if collect is not None:
+            if collect is not None and name in ("world4v2x", "framewise", "single"):
                 vis_rows.append((name, collect.rows))
                 if name == "world4v2x":
-                    maps = collect.maps
+                    maps = collect
         if name in ("world4v2x", "framewise"):
             pts = []
             for lvl in NOISE_LEVELS:
@@ -220,47 +275,83 @@ def run_demo(out="runs/demo", data="data/demo", pretrained=False, progress=True,
                 pts.append((lvl, r["ap"]["0.7"]["global"]))
             curves[name] = pts
     timings["evaluate_s"] = time.time() - t
+    comparisons = _compare_rows(results)
     timings["total_s"] = time.time() - t0
 
     from ..viz import plot_detection_sequence, plot_maps, plot_noise_curve
 
-    plot_detection_sequence(vis_rows, out / "fig5_detections.png", fig_cfg.data.eval_range)
-    if maps:
-        plot_maps(maps, out / "fig6_maps.png", fig_cfg.data.lidar_range)
+    if vis_rows:
+        plot_detection_sequence(vis_rows, out / "fig5_detections.png", fig_cfg.data.eval_range)
+    if maps is not None and maps.maps:
+        plot_maps(maps.maps, out / "fig6_maps.png", fig_cfg.data.lidar_range, maps.map_agents, maps.map_gt)
     plot_noise_curve(curves, out / "fig4_pose_noise.png")
-    write_json({"results": results, "pose_noise_ap07_global": curves, "timings": timings,
-                "checkpoints": {k: str(v) for k, v in ckpts.items()}}, out / "results.json")
-    report = _report(results, curves, timings, ckpts, data, pretrained)
+    slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
+    write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "pose_noise_ap07_global": curves,
+                "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
+               out / "results.json")
+    for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
+        write_json(rs, out / f"results_{name}.json")
+    report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
     return out / "report.md"
 
 
-def _report(results, curves, timings, ckpts, data, pretrained) -> str:
+def _compare_rows(results: dict) -> dict:
+    """Each row against World4V2X: paired bootstrap over the test scenarios, per setting."""
+    from ..eval.bootstrap import paired_bootstrap
+
+    ref = results.get("world4v2x")
+    if ref is None:
+        return {}
+    return {name: {s: paired_bootstrap(ref[s], r[s]) for s in ("sync", "async")}
+            for name, r in results.items() if name != "world4v2x"}
+
+
+def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows) -> str:
+    any_res = next(iter(next(iter(results.values())).values()))
     lines = ["# World4V2X demo report", "",
-             f"Dataset: simulated `demo` preset in `{data}` (test split, fixed ego = smallest CAV id). "
-             f"Models: {'shipped checkpoints' if pretrained else 'trained in this run'} "
+             f"Dataset: simulated `demo` preset in `{data}` (test split: {len(any_res.get('per_scenario', {}))} scenarios, "
+             f"{any_res['frames']} frames, {any_res['num_gt']} GT boxes; fixed ego = "
+             f"{any_res['protocol']['test_ego']}, protocol `{any_res['protocol']['name']}`). "
+             f"Models: {'trained in this run' if trained else 'shipped checkpoints'} "
              f"({', '.join(f'{k}: `{v}`' for k, v in ckpts.items())}).",
              "Async = 200 ms transmission + 10 ms backbone delay (2 frames) and pose noise 0.2 m / 0.2 deg on non-ego agents.",
-             "", "## AP (paper Table 1 shape)", "", method_table(results, "global"), method_table(results, "local"),
-             "## Stability, communication, latency (async)", "",
-             "| Method | flip rate | centre jitter (m) | MB/frame | log2 bytes | ms/frame |", "|---|---|---|---|---|---|"]
+             "Numbers come from simulated data and CPU-sized training: they are not comparable in kind with the "
+             "paper's V2XSet figures.", ""]
+    if missing:
+        lines += [f"Not available (no {'training step' if trained else 'shipped checkpoint'}): {', '.join(missing)}.", ""]
+    lines += ["## AP (paper Table 1 shape)", "", method_table(results, "global"), method_table(results, "local")]
+    if comparisons:
+        lines += ["## Ablations (paper Table 2 rows): World4V2X minus each row, AP % (global sort)", "",
+                  "95 % paired bootstrap interval over the test scenarios (2,000 replicates); a positive "
+                  "difference means World4V2X is ahead.", "",
+                  "| Row | what | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|---|"]
+        for name, cmp in comparisons.items():
+            cells = []
+            for s in ("sync", "async"):
+                for thr in ("0.5", "0.7"):
+                    v = cmp[s]["ap"][thr]["global"]
+                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
+            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | " + " | ".join(cells) + " |")
+        lines += ["", "`*`: the interval excludes zero.", ""]
+    lines += ["## Stability, communication, latency (async)", "",
+              "| Method | flip rate | centre jitter (m) | MB/frame | log2 bytes | ms/frame |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
         a = r["async"]
         lines.append(f"| {name} | {a['stability']['flip_rate']:.3f} | {a['stability']['centre_jitter_m']:.3f} | "
                      f"{a['communication']['mean_mb_per_frame']:.3f} | {a['communication']['log2_bytes']:.1f} | "
                      f"{a['latency_ms_per_frame']['median']:.1f} |")
-    lines += ["", "## AP@0.7 (global) against pose noise (async delay kept)", "", "| noise std | " + " | ".join(curves) + " |",
-              "|---|" + "---|" * len(curves)]
-    for i, lvl in enumerate(NOISE_LEVELS):
-        lines.append(f"| {lvl} | " + " | ".join(f"{100 * curves[n][i][1]:.2f}" for n in curves) + " |")
-    w, f = results.get("world4v2x"), results.get("framewise")
-    if w and f:
-        dw = 100 * (w["async"]["ap"]["0.7"]["global"] - f["async"]["ap"]["0.7"]["global"])
-        lines += ["", f"World4V2X minus frame-wise, async AP@0.7 (global): {dw:+.2f} points."]
-    lines += ["", "## Figures", "", "- `fig5_detections.png`: detections (green) against GT (red) on consecutive async frames",
-              "- `fig6_maps.png`: observability M^ and temporal belief h of World4V2X",
+    if curves:
+        lines += ["", "## AP@0.7 (global) against pose noise (async delay kept)", "", "| noise std | " + " | ".join(curves) + " |",
+                  "|---|" + "---|" * len(curves)]
+        for i, lvl in enumerate(NOISE_LEVELS):
+            lines.append(f"| {lvl} | " + " | ".join(f"{100 * curves[n][i][1]:.2f}" for n in curves) + " |")
+    lines += ["", "## Figures", "",
+              "- `fig5_detections.png`: consecutive async frames of the first test scenario, ego frame in metres; "
+              "true positives (IoU >= 0.5) green, false positives red, missed GT dashed blue; ego, CAVs and RSUs marked",
+              "- `fig6_maps.png`: observability M^ and temporal belief h of World4V2X, agents and GT marked",
               "- `fig4_pose_noise.png`: AP@0.7 against pose-noise level", "",
               "![fig5](fig5_detections.png)", "", "![fig6](fig6_maps.png)", "", "![fig4](fig4_pose_noise.png)", "",
               "## Timings (s)", "", *(f"- {k}: {v:.0f}" for k, v in timings.items()), ""]
