@@ -98,7 +98,8 @@ def _cmd_eval(a) -> int:
     from .engine.demo import evaluate_checkpoint
 
     settings = ["sync", "async"] if a.setting == "both" else [a.setting]
-    evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, a.overrides, out_dir=a.out, save_vis=a.save_vis,
+    overrides = list(a.overrides) + ([f"data.gt={a.gt}"] if a.gt else [])
+    evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, overrides, out_dir=a.out, save_vis=a.save_vis,
                         progress=not a.quiet, max_frames=a.max_frames)
     return 0
 
@@ -130,6 +131,13 @@ def _cmd_compare(a) -> int:
         from .engine.evaluate import write_json
 
         write_json(out, a.json)
+    return 0
+
+
+def _cmd_sweep(a) -> int:
+    from .engine.sweep import run_sweep_cli
+
+    run_sweep_cli(a.checkpoints, a.data, a.kind, a.split, a.out, a.overrides, progress=not a.quiet, max_frames=a.max_frames)
     return 0
 
 
@@ -195,8 +203,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output folder (default: runs/eval_<config name>_<split>)")
     s.add_argument("--save-vis", action="store_true", help="write detection and map pictures")
     s.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames (0: all)")
+    s.add_argument("--gt", choices=["visible", "all"], default=None,
+                   help="visible: the field's protocol (default); all: every vehicle in range incl. CAVs, with "
+                        "recall by visibility (simulated data only)")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")
     s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("sweep", help="AP against delay, message loss or pose noise for one or more checkpoints")
+    s.add_argument("checkpoints", nargs="+", help="checkpoint files or run folders")
+    s.add_argument("--data", required=True, help="dataset root")
+    s.add_argument("--kind", required=True, choices=["delay", "loss", "noise"])
+    s.add_argument("--split", default="test")
+    s.add_argument("--out", default=None, help="output folder (default runs/sweep_<kind>)")
+    s.add_argument("--max-frames", type=int, default=0, help="only the first N frames of the split (0: all)")
+    s.add_argument("--override", dest="overrides", action="append", default=[],
+                   help="key=value for every checkpoint (e.g. data.gt=all); repeatable")
+    s.set_defaults(fn=_cmd_sweep)
 
     s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")
     s.add_argument("results_a", help="results.json (or its folder) of method A")

@@ -54,6 +54,12 @@ class DataConfig:
     # nearest in range) or "opencood" (OpenCOOD's string order of the folder names, its first
     # max_agents, range on the transmitted pose): the latter reproduces published OPV2V/V2XSet numbers
     protocol: Literal["world4v2x", "opencood"] = "world4v2x"
+    # ground truth: "visible" (the field's protocol: vehicles some member agent's LiDAR hits now,
+    # never the CAVs) or "all" (every vehicle in the evaluation range, CAVs included; needs the
+    # simulator's world_state.json); "all" adds recall by visibility class to the results
+    gt: Literal["visible", "all"] = "visible"
+    # "occluded_recent": not hit now but hit by a member agent within this many past frames (1 s)
+    recent_frames: int = 10
 
 
 @dataclass
@@ -298,7 +304,7 @@ class Config:
     _RANGES = (
         ("data.voxel_size", 0.0, None, False), ("data.max_points_per_pillar", 1, None, True),
         ("data.max_pillars", 1, None, True), ("data.comm_range", 0.0, None, False), ("data.max_agents", 1, None, True),
-        ("data.clip_length", 1, None, True), ("data.clip_stride", 1, None, True),
+        ("data.clip_length", 1, None, True), ("data.clip_stride", 1, None, True), ("data.recent_frames", 1, None, True),
         ("wild.transmission_delay_ms", 0.0, None, True), ("wild.backbone_delay_ms", 0.0, None, True),
         ("wild.pose_noise_xy", 0.0, None, True), ("wild.pose_noise_yaw", 0.0, None, True),
         ("wild.message_loss", 0.0, 1.0, True),

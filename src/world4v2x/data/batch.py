@@ -35,6 +35,7 @@ class FrameInput:
     scenario_start: bool
     seed: int
     agent_ids: list
+    gt_class: np.ndarray | None = None  # (M,) visibility class per GT box (data.gt = "all")
 
 
 @dataclass
@@ -106,6 +107,7 @@ def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None =
         scenario_start=sample.scenario_start,
         seed=sample.seed,
         agent_ids=[a.agent_id for a in sample.agents],
+        gt_class=sample.gt_class,
     )
 
 

@@ -271,11 +271,35 @@ class Sample:
     ego_motion: np.ndarray  # (4, 4) T(ego at t-1 -> ego at t); identity at t = 0
     scenario_start: bool
     dropped: list[int] = field(default_factory=list)  # non-ego agents whose message was lost
+    # with data.gt = "all": per GT box its visibility class (index into GT_CLASSES)
+    gt_class: np.ndarray | None = None
 
     @property
     def seed(self) -> int:
         """Deterministic per (scenario, frame) seed, e.g. for the CDR noise at inference."""
         return frame_seed(self.scenario, self.frame)
+
+
+GT_CLASSES = ("visible", "occluded_recent", "unseen", "cav")
+WORLD_STATE_FILE = "world_state.json"
+
+
+def load_world_state(scn: "Scenario") -> dict | None:
+    """The simulator's ``<scenario>/world_state.json`` (every vehicle per frame, with the LiDAR
+    returns each agent got), or None where the dataset has none (real OPV2V / V2XSet)."""
+    path = scn.path / WORLD_STATE_FILE
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: unreadable world-state file ({exc})") from exc
+    if not isinstance(doc, dict) or doc.get("format") != "world4v2x-world-state-1" or not isinstance(doc.get("frames"), dict):
+        raise DatasetError(f"{path}: not a world4v2x world-state file (key 'format' must be 'world4v2x-world-state-1')")
+    missing = [s for s in scn.stems if s not in doc["frames"]]
+    if missing:
+        raise DatasetError(f"{path}: no entry for frame(s) {', '.join(missing[:3])} of the scenario")
+    return doc
 
 
 def frame_seed(scenario: str, frame: int) -> int:
@@ -302,6 +326,7 @@ class CoopDataset:
         self.scenarios = index_split(self.root, split)
         self.stats = {"no_neighbour": 0, "empty_cloud": 0, "dropped_messages": 0}
         self._warned_rsu_ego: set = set()
+        self._world: dict = {}
 
     def __repr__(self) -> str:
         n = sum(len(s) for s in self.scenarios)
@@ -398,6 +423,9 @@ class CoopDataset:
         if len(gt):
             keep = corners_in_range(boxes_to_corners(gt), d.eval_range)
             gt, ids = gt[keep], ids[keep]
+        gt_class = None
+        if d.gt == "all":
+            gt, ids, gt_class = self._all_gt(scn, t, ego, ego_pose, members)
 
         delay = wild.delay_frames
         agents, dropped = [], []
@@ -419,7 +447,41 @@ class CoopDataset:
             motion = relative_transform(prev, ego_pose)  # T(ego at t-1 -> ego at t)
         else:
             motion = np.eye(4)
-        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped)
+        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped, gt_class)
+
+    def _all_gt(self, scn: Scenario, t: int, ego: int, ego_pose: np.ndarray, members: list):
+        """``data.gt: all``: every vehicle of the world state within the evaluation range (ego
+        frame at t), CAVs included, the ego itself excluded; with its visibility class."""
+        if scn.name not in self._world:
+            self._world[scn.name] = load_world_state(scn)
+        world = self._world[scn.name]
+        if world is None:
+            raise DatasetError(f"{scn.path}: no {WORLD_STATE_FILE} (real OPV2V / V2XSet data): only data.gt=visible "
+                               "can be evaluated here")
+        now = world["frames"][scn.stems[t]]
+        entries = {int(v): e for v, e in now.items() if int(v) != ego}
+        if not entries:
+            return np.zeros((0, 7)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        try:
+            gt, ids = vehicles_to_boxes(entries, ego_pose)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise DatasetError(f"{scn.path / WORLD_STATE_FILE} frame {scn.stems[t]}: bad vehicle entry: {exc}") from exc
+        keep = corners_in_range(boxes_to_corners(gt), self.data.eval_range) if len(gt) else np.zeros(0, bool)
+        gt, ids = gt[keep], ids[keep]
+        member_keys = {str(a) for a in members}
+        past = [world["frames"][scn.stems[k]] for k in range(max(0, t - self.data.recent_frames), t)]
+        cls = np.zeros(len(ids), np.int64)
+        for i, v in enumerate(ids.tolist()):
+            e = now[str(v)]
+            if e.get("cav"):
+                cls[i] = GT_CLASSES.index("cav")
+            elif member_keys & set(e.get("hits", {})):
+                cls[i] = GT_CLASSES.index("visible")
+            elif any(member_keys & set(f.get(str(v), {}).get("hits", {})) for f in past):
+                cls[i] = GT_CLASSES.index("occluded_recent")
+            else:
+                cls[i] = GT_CLASSES.index("unseen")
+        return gt, ids, cls
 
     # -- iteration orders ------------------------------------------------------------------------
     def stream(self):

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from ..config import Config, config_from_dict, config_to_dict, load_config, merge_dicts, parse_overrides
-from ..eval import ap_table, method_table
+from ..eval import ap_table, method_table, visibility_table
 from ..models import build_model
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
 from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
@@ -27,7 +27,7 @@ NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
 # post-processing, how it runs. Anything else (voxel size, ranges of the grid, channels, the
 # stages ...) changes what the weights mean and is refused.
 EVAL_OVERRIDABLE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
-                    "data.use_cache", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
+                    "data.use_cache", "data.gt", "data.recent_frames", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
                     "train.num_workers")
 
 
@@ -90,6 +90,7 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
     for setting, r in all_res.items():
         md.append(ap_table(r, f"{setting}"))
         md.append(_extras_line(r))
+        md.append(visibility_table(r))
     md.append(method_table({cfg.name: all_res}))
     (out / "results.md").write_text("\n".join(md))
     print("\n".join(md))  # the command's own output: the table

@@ -69,7 +69,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
         lat.append(1000.0 * (time.perf_counter() - t0))
         nbytes.append(out.bytes_sent[0])
         frames.append({"pred_boxes": boxes, "pred_scores": scores, "gt_boxes": fin.gt_boxes.astype(np.float64),
-                       "gt_ids": fin.gt_ids, "scenario": fin.scenario, "frame": fin.frame})
+                       "gt_ids": fin.gt_ids, "scenario": fin.scenario, "frame": fin.frame, "gt_class": fin.gt_class})
         if keep_outputs is not None:
             keep_outputs(fin, out, boxes, scores)
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
@@ -78,6 +78,11 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
 def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
     """The content of results.json: AP (both orders), stability, communication, latency, context."""
     res = evaluate(run["frames"], per_scenario=True)
+    if cfg.data.gt == "all":
+        from ..eval import ap_by_distance, recall_by_visibility
+
+        res["recall_by_visibility"] = recall_by_visibility(run["frames"])
+        res["ap_by_distance"] = ap_by_distance(run["frames"])
     lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)
     return {
         **res,
@@ -89,6 +94,7 @@ def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_des
         "frames": len(run["frames"]),
         "setting": dataclasses.asdict(wild) | {"delay_frames": wild.delay_frames},
         "eval_range": list(cfg.data.eval_range),
+        "ground_truth": cfg.data.gt,
         "protocol": {"name": cfg.data.protocol, "max_agents": cfg.data.max_agents, "comm_range_m": cfg.data.comm_range,
                      "test_ego": ("first agent of OpenCOOD's string order of the folder names" if cfg.data.protocol == "opencood"
                                   else "smallest CAV id")},

@@ -3,10 +3,11 @@
 from .ap import DEFAULT_THRESHOLDS, EvalInputError, evaluate, match_frame, voc_ap
 from .comm import message_bytes, summarize_comm
 from .postprocess import postprocess, rotated_nms
-from .report import ap_table, method_table
+from .report import ap_table, method_table, visibility_table
 from .stability import temporal_stability
+from .visibility import DISTANCE_BINS, ap_by_distance, recall_by_visibility
 
 __all__ = [
-    "DEFAULT_THRESHOLDS", "EvalInputError", "ap_table", "evaluate", "match_frame", "message_bytes",
-    "method_table", "postprocess", "rotated_nms", "summarize_comm", "temporal_stability", "voc_ap",
+    "DEFAULT_THRESHOLDS", "DISTANCE_BINS", "EvalInputError", "ap_by_distance", "recall_by_visibility", "ap_table", "evaluate", "match_frame", "message_bytes",
+    "method_table", "postprocess", "rotated_nms", "summarize_comm", "temporal_stability", "visibility_table", "voc_ap",
 ]

@@ -29,3 +29,20 @@ def method_table(rows: dict, order: str = "global") -> str:
                 cells.append(f"{100 * v['ap'][thr][order]:.2f}" if v else "-")
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
+
+
+def visibility_table(results: dict) -> str:
+    """Recall by visibility class and AP by distance (results evaluated with data.gt = all)."""
+    rv, ad = results.get("recall_by_visibility"), results.get("ap_by_distance")
+    if not rv:
+        return ""
+    out = ["Ground truth: every vehicle in range, CAVs included (`--gt all`). Recall of the detections behind the "
+           "AP figure, by class:", "", "| class | objects | recall@0.5 | recall@0.7 |", "|---|---|---|---|"]
+    for name, r in rv.items():
+        cell = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+        out.append(f"| {name} | {r['objects']} | {cell(r['recall@0.5'])} | {cell(r['recall@0.7'])} |")
+    if ad:
+        out += ["", "| distance from the ego (m) | GT | AP@0.5 (global) | AP@0.7 (global) |", "|---|---|---|---|"]
+        for name, r in ad.items():
+            out.append(f"| {name} | {r['num_gt']} | {100 * r['ap']['0.5']['global']:.2f} | {100 * r['ap']['0.7']['global']:.2f} |")
+    return "\n".join(out) + "\n"

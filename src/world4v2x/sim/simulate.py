@@ -177,9 +177,12 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
     dirs_rsu = preset.rsu_lidar.directions()
     first_stem = 68 + 2 * int(rng.integers(0, 40))
     n_points = 0
+    world_frames = {}
+    cav_ids = {int(tr.ids[i]) for i in cavs}
     for f in range(frames):
         stem = f"{first_stem + 2 * f:06d}"
         boxes, ids = _agent_boxes(tr, town, poles)
+        hits_now: dict = {}
         sensors = [(int(tr.ids[i]), tr.x[i], tr.y[i], tr.yaw[i], CAV_LIDAR_HEIGHT, preset.lidar, dirs_cav, False, i)
                    for i in cavs]
         sensors += [(rid, x, y, 0.0, RSU_LIDAR_HEIGHT, preset.rsu_lidar, dirs_rsu, True, None)
@@ -204,6 +207,9 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
             inten = np.clip(refl * np.exp(-0.004 * r) + g.normal(0, 0.03, len(r)), 0, 1)
             pts = np.concatenate([pts_dir * r[:, None], inten[:, None]], axis=1)[keep].astype(np.float32)
             hid = hid[keep]
+            vid, cnt = np.unique(hid[hid >= 0], return_counts=True)
+            for v, c in zip(vid.tolist(), cnt.tolist()):
+                hits_now.setdefault(int(v), {})[str(aid)] = int(c)
             n_points += len(pts)
             write_pcd(scn_dir / str(aid) / f"{stem}.pcd", pts)
             seen = set(int(v) for v in np.unique(hid) if v >= 0) - set(agent_ids)
@@ -234,11 +240,32 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
             with open(tmp, "w") as fh:
                 yaml.dump(meta, fh, Dumper=_Dumper, sort_keys=False)
             os.replace(tmp, scn_dir / str(aid) / f"{stem}.yaml")
+        # the whole world at this frame: every vehicle, CAV or not, and the returns each agent got
+        world_frames[stem] = {int(v): {**_vehicle_entry(tr, j), "cav": int(v) in cav_ids, "hits": hits_now.get(int(v), {})}
+                              for j, v in enumerate(tr.ids.tolist())}
         # the datasets store one frame per 100 ms (stems step by 2 over CARLA's 20 Hz ticks)
         step_traffic(tr, town, t_sim, rng)
         patches.step()
         t_sim += DT
+    write_world_state(scn_dir, agent_ids, world_frames)
     return {"scenario": f"{split}/{name}", "agents": len(agent_ids), "frames": frames, "points": n_points}
+
+
+WORLD_STATE_FILE = "world_state.json"
+
+
+def write_world_state(scn_dir: Path, agent_ids: list, frames: dict) -> Path:
+    """``<scenario>/world_state.json``: per frame stem every vehicle of the scene (its frame-yaml
+    entry, ``cav``, and ``hits``: LiDAR returns per agent id). A file, not a folder, so the OPV2V
+    layout stays exactly what other loaders read (they take every folder for an agent)."""
+    import json
+
+    doc = {"format": "world4v2x-world-state-1", "agents": [int(a) for a in agent_ids],
+           "frames": {stem: {str(v): e for v, e in veh.items()} for stem, veh in frames.items()}}
+    tmp = scn_dir / (WORLD_STATE_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, separators=(",", ":")))
+    os.replace(tmp, scn_dir / WORLD_STATE_FILE)
+    return scn_dir / WORLD_STATE_FILE
 
 
 def _job(args):

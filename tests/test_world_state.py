@@ -1,0 +1,149 @@
+"""The simulator's world state, --gt all with recall by visibility, and the robustness sweeps."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from world4v2x.config import load_config
+from world4v2x.data import CoopDataset, StreamDataset
+from world4v2x.data.dataset import GT_CLASSES, DatasetError, load_world_state
+
+
+def _cfg(root, *extra):
+    return load_config("tiny", [f"data.root={root}", *extra])
+
+
+def test_world_state_round_trip(tiny_data):
+    ds = CoopDataset(_cfg(tiny_data).data, _cfg(tiny_data).wild, "train")
+    for scn in ds.scenarios:
+        world = load_world_state(scn)
+        assert world is not None and set(world["agents"]) == set(scn.agents)
+        for t, stem in enumerate(scn.stems):
+            frame = world["frames"][stem]
+            for a in scn.agents:
+                listed = ds._meta(scn, a, t)["vehicles"]
+                for v in listed:  # every vehicle an agent's yaml lists, the world state has, with its hits
+                    assert frame[str(v)]["hits"].get(str(a), 0) > 0
+                    assert frame[str(v)]["location"] == pytest.approx(listed[v]["location"])
+            cavs = {int(v) for v, e in frame.items() if e["cav"]}
+            assert cavs == {a for a in scn.agents if a >= 0}  # CAVs are in the world, never in `vehicles`
+
+
+def _all_and_visible(tiny_data, split="test", setting="sync"):
+    out = []
+    cv, ca = _cfg(tiny_data), _cfg(tiny_data, "data.gt=all")
+    vis = CoopDataset(cv.data, dataclasses.replace(cv.wild, setting=setting), split)
+    al = CoopDataset(ca.data, dataclasses.replace(ca.wild, setting=setting), split)
+    for scn in vis.scenarios:
+        ego = vis.test_ego(scn)
+        for t in range(len(scn)):
+            out.append((vis.sample(scn, t, ego), al.sample(scn, t, ego)))
+    return out
+
+
+def test_all_gt_contains_the_visible_gt_and_more(tiny_data):
+    cav = 0
+    for split in ("train", "test"):
+        for v, a in _all_and_visible(tiny_data, split):
+            cls = dict(zip(a.gt_ids.tolist(), a.gt_class.tolist()))
+            visible_ids = {i for i, c in cls.items() if c == GT_CLASSES.index("visible")}
+            assert visible_ids == set(v.gt_ids.tolist())  # the "visible" class is exactly today's protocol
+            assert v.ego_id not in cls  # the ego itself is never ground truth
+            j = {i: k for k, i in enumerate(a.gt_ids.tolist())}
+            for k, i in enumerate(v.gt_ids.tolist()):
+                np.testing.assert_allclose(a.gt_boxes[j[i]], v.gt_boxes[k], atol=1e-9)
+            cav += sum(c == GT_CLASSES.index("cav") for c in cls.values())
+    assert cav > 0  # the other CAVs are ground truth in `all`, never in `visible`
+
+
+def test_hidden_cars_are_in_all_but_not_in_visible(tiny_data, tmp_path):
+    """A car 12 m ahead of the ego that the ego's LiDAR hits in frames 0-1 and nobody hits after
+    (as behind a building: the ray caster gives such a car no return, tests/test_sim.py), and a
+    parked car nobody ever hits: in `all` as occluded_recent / unseen, never in `visible`."""
+    root = tmp_path / "d"
+    shutil.copytree(tiny_data / "test", root / "test")
+    cfg = _cfg(root, "data.gt=all")
+    ds = CoopDataset(cfg.data, cfg.wild, "test")
+    scn = ds.scenarios[0]
+    ego = ds.test_ego(scn)
+    path = scn.path / "world_state.json"
+    doc = json.loads(path.read_text())
+    for t, stem in enumerate(scn.stems):
+        p = ds._meta(scn, ego, t)["lidar_pose"]
+        yaw = np.radians(p[4])
+        car = {"location": [p[0] + 12 * np.cos(yaw), p[1] + 12 * np.sin(yaw), 0.0], "center": [0, 0, 0.75],
+               "angle": [0, p[4], 0], "extent": [2.2, 1.0, 0.75], "speed": 20.0, "cav": False,
+               "hits": {str(ego): 30} if t < 2 else {}}
+        parked = dict(car, location=[p[0] - 15 * np.cos(yaw), p[1] - 15 * np.sin(yaw), 0.0], hits={})
+        doc["frames"][stem]["99998"] = car
+        doc["frames"][stem]["99999"] = parked
+    path.write_text(json.dumps(doc))
+    vis = CoopDataset(_cfg(root).data, cfg.wild, "test")
+    for t in range(len(scn)):
+        s = ds.sample(scn, t, ego)
+        cls = dict(zip(s.gt_ids.tolist(), s.gt_class.tolist()))
+        assert GT_CLASSES[cls[99999]] == "unseen"
+        assert GT_CLASSES[cls[99998]] == ("visible" if t < 2 else "occluded_recent")
+        assert not {99998, 99999} & set(vis.sample(scn, t, ego).gt_ids.tolist())
+    short = CoopDataset(_cfg(root, "data.gt=all", "data.recent_frames=1").data, cfg.wild, "test")
+    s = short.sample(scn, 3, ego)  # last hit at frame 1: two frames ago, beyond a 1-frame memory
+    assert GT_CLASSES[dict(zip(s.gt_ids.tolist(), s.gt_class.tolist()))[99998]] == "unseen"
+
+
+def test_recall_classes_partition_the_all_gt(tiny_data, tmp_path):
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.engine.demo import evaluate_checkpoint
+    from world4v2x.models import build_model
+
+    cfg = _cfg(tiny_data)
+    save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg, step=1)
+    res = evaluate_checkpoint(tmp_path / "m.pt", tiny_data, "test", ("async",), ["data.gt=all", "post.score_threshold=0.0"],
+                              out_dir=tmp_path / "e", progress=False)["async"]
+    rv = res["recall_by_visibility"]
+    assert set(rv) == set(GT_CLASSES) and sum(r["objects"] for r in rv.values()) == res["num_gt"]
+    assert sum(r["num_gt"] for r in res["ap_by_distance"].values()) == res["num_gt"]
+    assert res["ground_truth"] == "all"
+    assert "recall@0.7" in (tmp_path / "e" / "results.md").read_text() or "| visible |" in (tmp_path / "e" / "results.md").read_text()
+
+
+def test_all_gt_needs_the_world_state(tiny_data, tmp_path):
+    root = tmp_path / "real_like"
+    shutil.copytree(tiny_data / "test", root / "test")
+    for f in (root / "test").glob("*/world_state.json"):
+        f.unlink()
+    cfg = _cfg(root, "data.gt=all")
+    ds = CoopDataset(cfg.data, cfg.wild, "test")
+    scn = ds.scenarios[0]
+    with pytest.raises(DatasetError, match="only data.gt=visible"):
+        ds.sample(scn, 0, ds.test_ego(scn))
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_data / "test", bad / "test")
+    wf = next((bad / "test").glob("*/world_state.json"))
+    wf.write_text(json.dumps({"format": "something-else"}))
+    ds = CoopDataset(_cfg(bad, "data.gt=all").data, cfg.wild, "test")
+    with pytest.raises(DatasetError, match="world-state"):
+        for scn in ds.scenarios:
+            ds.sample(scn, 0, ds.test_ego(scn))
+
+
+def test_sweep_reproduces_the_async_evaluation_at_its_default_level(tiny_data, tmp_path):
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.engine.demo import evaluate_checkpoint, load_trained
+    from world4v2x.engine.sweep import SWEEPS, plot_sweep, sweep, wild_at
+    from world4v2x.models import build_model
+
+    cfg = _cfg(tiny_data, "post.score_threshold=0.0")
+    save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg, step=1)
+    ref = evaluate_checkpoint(tmp_path / "m.pt", tiny_data, "test", ("async",), out_dir=tmp_path / "e", progress=False)["async"]
+    model, c, _ = load_trained(tmp_path / "m.pt", data_root=str(tiny_data))
+    for kind, default in (("delay", 200.0), ("loss", 0.0), ("noise", 0.2)):
+        res = sweep({"m": (model, c, "m.pt")}, tiny_data, kind, levels=(default,), progress=False)
+        assert res["m"][0]["ap"] == ref["ap"], kind
+    assert wild_at(c.wild, "delay", 400.0).delay_frames == 4 and wild_at(c.wild, "delay", 0.0).delay_frames == 0
+    assert len(SWEEPS["loss"][0]) == 4
+    res = sweep({"m": (model, c, "m.pt")}, tiny_data, "loss", levels=(0.0, 1.0), progress=False)
+    plot_sweep(res, "loss", tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 5000
