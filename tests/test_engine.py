@@ -139,7 +139,7 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
               TrainStep("framewise", "tiny", off, "framewise_pre"),
               TrainStep("single", "tiny", off + ("model.mode=single", "model.som.enabled=false"))]
     report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, rows=rows, recipe=recipe, train_models=True,
-                      overrides=["train.max_steps=2", "train.eval_every=0"])
+                      overrides=["train.max_steps=2", "train.eval_every=0"], sweep_frames=6)
     text = report.read_text()
     assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
     assert "global sort" in text and "local sort" in text and "Not available" in text and "no_tce" in text
@@ -148,7 +148,10 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     assert set(res["results"]["world4v2x"]) == {"sync", "async"}
     assert set(res["comparisons_vs_world4v2x"]) == {"framewise", "single"}
     assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2, 0.4, 0.6]
-    for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png"):
+    assert set(res["sweeps"]) == {"delay", "loss", "noise"} and set(res["sweeps"]["delay"]) == {"world4v2x", "framewise", "single"}
+    assert set(res["visibility_async"]["single"]["recall_by_visibility"]) == {"visible", "occluded_recent", "unseen", "cav"}
+    assert "What a world model is for" in text and "Robustness sweeps" in text
+    for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png", "sweep_delay.png", "sweep_loss.png"):
         assert (tmp_path / "demo" / fig).stat().st_size > 5000
     # the fine-tuned rows really started from the pre-trained Model 3
     pre = load_checkpoint(tmp_path / "demo" / "framewise_pre" / "latest.pt")
@@ -159,6 +162,6 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     ship.mkdir()
     for n in ("world4v2x", "single"):
         (ship / f"{n}.pt").write_bytes((tmp_path / "demo" / n / "latest.pt").read_bytes())
-    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship)
+    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_frames=6)
     text = report.read_text()
     assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]

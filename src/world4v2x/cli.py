@@ -144,7 +144,8 @@ def _cmd_sweep(a) -> int:
 def _cmd_demo(a) -> int:
     from .engine.demo import run_demo
 
-    run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers)
+    run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers, seed=a.seed,
+             sweep_frames=a.sweep_frames)
     return 0
 
 
@@ -235,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "checkpoints/demo/*.pt (about 15 min on 2 CPU cores)")
     s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     s.add_argument("--workers", type=int, default=2, help="simulator processes")
+    s.add_argument("--seed", type=int, default=0, help="simulator seed when the data folder has to be written")
+    s.add_argument("--sweep-frames", type=int, default=160, help="test frames of the delay / loss / noise sweeps (0: all)")
     s.set_defaults(fn=_cmd_demo)
     return p
 

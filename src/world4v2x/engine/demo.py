@@ -20,7 +20,6 @@ from .train import default_device, to_memory_format, train
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[3]
-NOISE_LEVELS = (0.0, 0.2, 0.4, 0.6)
 
 
 # what may change on a trained checkpoint: the setting it is evaluated in, the protocol, the
@@ -188,8 +187,10 @@ def demo_recipe(pre_epochs: int = 3, ft_epochs: int = 2, ft_lr: float = 5e-4) ->
     return steps
 
 
-def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=("train", "validate", "test")) -> None:
-    """Simulates (seed 0) and caches the splits not yet there; a marker file lists what is complete."""
+def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=("train", "validate", "test"),
+                 seed: int = 0) -> None:
+    """Simulates (``seed``) and caches the splits not yet there; a marker file lists what is
+    complete. A folder without the marker whose split folders all exist is used as it is."""
     from ..data import prepare_cache
     from ..sim import simulate_dataset
 
@@ -200,19 +201,25 @@ def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=(
             have = json.loads(marker.read_text()).get("splits", ["train", "validate", "test"])
         except json.JSONDecodeError:
             have = []
+    elif data.is_dir() and all((data / sp).is_dir() for sp in splits):
+        log.info("using the dataset in %s as it is (no demo marker)", data)
+        return
     todo = [s for s in splits if s not in have]
     if not todo:
         log.info("using the simulated dataset in %s", data)
         return
     t = time.time()
-    simulate_dataset(data, preset, seed=0, workers=workers, progress=progress, splits=todo)
+    simulate_dataset(data, preset, seed=seed, workers=workers, progress=progress, splits=todo)
     prepare_cache(data, splits=tuple(todo), progress=progress)
-    marker.write_text(json.dumps({"preset": preset, "seed": 0, "splits": sorted(set(have) | set(todo)),
+    marker.write_text(json.dumps({"preset": preset, "seed": seed, "splits": sorted(set(have) | set(todo)),
                                   "seconds": time.time() - t}))
 
 
+SWEEP_ROWS = ("world4v2x", "framewise", "single")
+
+
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
-             recipe=None, overrides=(), preset="demo", checkpoints_dir=None) -> Path:
+             recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160) -> Path:
     """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
     ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
     bootstrap over the test scenarios, write report.md with the figures.
@@ -223,7 +230,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     out, data = Path(out), Path(data)
     out.mkdir(parents=True, exist_ok=True)
     rows = rows or DEMO_ROWS
-    _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",))
+    _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",), seed)
     timings = {"simulate_and_cache_s": time.time() - t0}
     ckpts, missing = {}, []
     if train_models:
@@ -251,7 +258,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         if not ckpts:
             raise FileNotFoundError(f"{shipped}: no shipped checkpoint of {', '.join(rows)}; run `world4v2x demo --train`")
 
-    results, curves, vis_rows, maps, fig_cfg = {}, {}, [], None, None
+    results, models_sw, vis_rows, maps, fig_cfg = {}, {}, [], None, None
     t = time.time()
     for name, ck in ckpts.items():
         model, cfg, _ = load_trained(ck, data_root=str(data))
@@ -265,17 +272,25 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
                 vis_rows.append((name, collect.rows))
                 if name == "world4v2x":
                     maps = collect
-        if name in ("world4v2x", "framewise"):
-            pts = []
-            for lvl in NOISE_LEVELS:
-                if lvl == cfg.wild.pose_noise_xy == cfg.wild.pose_noise_yaw:
-                    r = results[name]["async"]
-                else:
-                    w = dataclasses.replace(wild_for(cfg, "async"), pose_noise_xy=lvl, pose_noise_yaw=lvl)
-                    r = results_dict(run_stream(model, cfg, "test", w, progress=progress), cfg, w, "test", {})
-                pts.append((lvl, r["ap"]["0.7"]["global"]))
-            curves[name] = pts
+        if name in SWEEP_ROWS:
+            models_sw[name] = (model, cfg, ck)
     timings["evaluate_s"] = time.time() - t
+    # what a world model is for: recall by visibility (every vehicle as GT) and the robustness sweeps
+    t = time.time()
+    visibility, sweeps = {}, {}
+    has_world = any((p / "world_state.json").is_file() for p in (data / "test").iterdir() if p.is_dir())
+    for name, (model, cfg, ck) in models_sw.items():
+        if has_world:
+            c_all = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, gt="all"))
+            w = wild_for(cfg, "async")
+            visibility[name] = results_dict(run_stream(model, c_all, "test", w, progress=progress), c_all, w, "test", {})
+    from .sweep import SWEEPS, plot_sweep, sweep
+
+    for kind in SWEEPS:
+        sweeps[kind] = sweep(models_sw, data, kind, "test", progress=progress, max_frames=sweep_frames)
+        plot_sweep(sweeps[kind], kind, out / f"sweep_{kind}.png")
+    curves = {n: [(p["level"], p["ap"]["0.7"]["global"]) for p in pts] for n, pts in sweeps["noise"].items()}
+    timings["visibility_and_sweeps_s"] = time.time() - t
     comparisons = _compare_rows(results)
     timings["total_s"] = time.time() - t0
 
@@ -287,12 +302,15 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         plot_maps(maps.maps, out / "fig6_maps.png", fig_cfg.data.lidar_range, maps.map_agents, maps.map_gt)
     plot_noise_curve(curves, out / "fig4_pose_noise.png")
     slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
+    vis_slim = {n: {k: r[k] for k in ("recall_by_visibility", "ap_by_distance", "num_gt", "ap")} for n, r in visibility.items()}
     write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "pose_noise_ap07_global": curves,
+                "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames,
                 "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
                out / "results.json")
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
-    report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows)
+    report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
+                     sweep_frames)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
@@ -310,7 +328,10 @@ def _compare_rows(results: dict) -> dict:
             for name, r in results.items() if name != "world4v2x"}
 
 
-def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows) -> str:
+def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
+            sweep_frames=0) -> str:
+    from .sweep import sweep_table
+
     any_res = next(iter(next(iter(results.values())).values()))
     lines = ["# World4V2X demo report", "",
              f"Dataset: simulated `demo` preset in `{data}` (test split: {len(any_res.get('per_scenario', {}))} scenarios, "
@@ -344,16 +365,39 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
         lines.append(f"| {name} | {a['stability']['flip_rate']:.3f} | {a['stability']['centre_jitter_m']:.3f} | "
                      f"{a['communication']['mean_mb_per_frame']:.3f} | {a['communication']['log2_bytes']:.1f} | "
                      f"{a['latency_ms_per_frame']['median']:.1f} |")
-    if curves:
-        lines += ["", "## AP@0.7 (global) against pose noise (async delay kept)", "", "| noise std | " + " | ".join(curves) + " |",
-                  "|---|" + "---|" * len(curves)]
-        for i, lvl in enumerate(NOISE_LEVELS):
-            lines.append(f"| {lvl} | " + " | ".join(f"{100 * curves[n][i][1]:.2f}" for n in curves) + " |")
+    if visibility:
+        lines += ["", "## What a world model is for: every vehicle as ground truth (async)", "",
+                  "Ground truth: every vehicle within the evaluation range, CAVs included (`--gt all`; the field's "
+                  "protocol above counts only vehicles a member agent hits now). Recall at IoU 0.5 / 0.7 of the "
+                  "detections behind the AP figure, by class: `visible` (hit now by a member agent), "
+                  "`occluded_recent` (not hit now, hit within the last 1 s), `unseen`, `cav` (another CAV).", "",
+                  "| Method | " + " | ".join(f"{c} (n) | {c} R@0.5 | {c} R@0.7" for c in next(iter(visibility.values()))["recall_by_visibility"]) + " |",
+                  "|---|" + "---|---|---|" * len(next(iter(visibility.values()))["recall_by_visibility"])]
+        for name, r in visibility.items():
+            cells = []
+            for c, v in r["recall_by_visibility"].items():
+                f = lambda x: "-" if x is None else f"{100 * x:.1f}"  # noqa: E731
+                cells += [str(v["objects"]), f(v["recall@0.5"]), f(v["recall@0.7"])]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines += ["", "AP by distance from the ego (`--gt all`, async, AP@0.7 global):", "",
+                  "| Method | " + " | ".join(next(iter(visibility.values()))["ap_by_distance"]) + " |",
+                  "|---|" + "---|" * len(next(iter(visibility.values()))["ap_by_distance"])]
+        for name, r in visibility.items():
+            lines.append(f"| {name} | " + " | ".join(f"{100 * v['ap']['0.7']['global']:.2f} (GT {v['num_gt']})"
+                                                     for v in r["ap_by_distance"].values()) + " |")
+    elif visibility is not None:
+        lines += ["", "Recall by visibility: the test data has no `world_state.json` (simulated before it existed, "
+                  "or real data): not measured."]
+    if sweeps:
+        lines += ["", f"## Robustness sweeps (async setting, one quantity changed; first {sweep_frames} test frames)", ""]
+        for kind, res in sweeps.items():
+            lines += [sweep_table(res, kind), f"![sweep {kind}](sweep_{kind}.png)", ""]
     lines += ["", "## Figures", "",
               "- `fig5_detections.png`: consecutive async frames of the first test scenario, ego frame in metres; "
               "true positives (IoU >= 0.5) green, false positives red, missed GT dashed blue; ego, CAVs and RSUs marked",
               "- `fig6_maps.png`: observability M^ and temporal belief h of World4V2X, agents and GT marked",
-              "- `fig4_pose_noise.png`: AP@0.7 against pose-noise level", "",
+              "- `fig4_pose_noise.png`: AP@0.7 against pose-noise level (the noise sweep)",
+              "- `sweep_{delay,loss,noise}.png`: AP@0.7 and AP@0.5 against each sweep's level", "",
               "![fig5](fig5_detections.png)", "", "![fig6](fig6_maps.png)", "", "![fig4](fig4_pose_noise.png)", "",
               "## Timings (s)", "", *(f"- {k}: {v:.0f}" for k, v in timings.items()), ""]
     return "\n".join(lines)
