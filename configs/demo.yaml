@@ -20,7 +20,10 @@ model:
     shrink_channels: 64
     shrink_stride: 1
   tce: {hidden_channels: 32}
-  cdr: {hidden_channels: 48, body_layers: 2}
+  # CDR as the paper writes it (FiLM denoiser, detection loss only) except the start of the reverse
+  # chain at inference, chosen on the validation split (docs/experiments.md): noise-free,
+  # F_S = sqrt(abar_S) X^. The U-Net denoiser / denoising loss / RMS scale levers were worse there.
+  cdr: {hidden_channels: 48, body_layers: 2, inference_noise: false}
   head: {channels: 32}
 train:
   batch_size: 2

@@ -17,7 +17,9 @@ model:
     num_upsample_filters: [8, 8, 8]
     shrink_channels: 16
   tce: {hidden_channels: 8}
-  cdr: {hidden_channels: 8, body_layers: 1, time_embed_dim: 8}
+  # the paper's literal CDR (the demo's chosen levers are tested with explicit overrides)
+  cdr: {denoiser: film, hidden_channels: 8, body_layers: 1, time_embed_dim: 8, denoise_loss_weight: 0.0,
+        input_scale: none, inference_noise: true}
   head: {channels: 8}
 train:
   batch_size: 2

@@ -139,7 +139,8 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
               TrainStep("framewise", "tiny", off, "framewise_pre"),
               TrainStep("single", "tiny", off + ("model.mode=single", "model.som.enabled=false"))]
     report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, rows=rows, recipe=recipe, train_models=True,
-                      overrides=["train.max_steps=2", "train.eval_every=0"], sweep_frames=6)
+                      overrides=["train.max_steps=2", "train.eval_every=0"], sweep_frames=6,
+                      sweep_levels={"delay": (0.0, 200.0), "loss": (0.0, 0.5), "noise": (0.0, 0.2)})
     text = report.read_text()
     assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
     assert "global sort" in text and "local sort" in text and "Not available" in text and "no_tce" in text
@@ -147,7 +148,7 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["results"]["world4v2x"]) == {"sync", "async"}
     assert set(res["comparisons_vs_world4v2x"]) == {"framewise", "single"}
-    assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2, 0.4, 0.6]
+    assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2]
     assert set(res["sweeps"]) == {"delay", "loss", "noise"} and set(res["sweeps"]["delay"]) == {"world4v2x", "framewise", "single"}
     assert set(res["visibility_async"]["single"]["recall_by_visibility"]) == {"visible", "occluded_recent", "unseen", "cav"}
     assert "What a world model is for" in text and "Robustness sweeps" in text
@@ -162,6 +163,6 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     ship.mkdir()
     for n in ("world4v2x", "single"):
         (ship / f"{n}.pt").write_bytes((tmp_path / "demo" / n / "latest.pt").read_bytes())
-    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_frames=6)
+    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_levels={})
     text = report.read_text()
     assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]

@@ -219,12 +219,14 @@ SWEEP_ROWS = ("world4v2x", "framewise", "single")
 
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
-             recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160) -> Path:
+             recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160,
+             sweep_levels: dict | None = None) -> Path:
     """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
     ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
     bootstrap over the test scenarios, write report.md with the figures.
 
-    ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` exist for tests.
+    ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` / ``sweep_levels`` ({kind:
+    levels}, only those kinds) exist for tests.
     """
     t0 = time.time()
     out, data = Path(out), Path(data)
@@ -286,10 +288,11 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
             visibility[name] = results_dict(run_stream(model, c_all, "test", w, progress=progress), c_all, w, "test", {})
     from .sweep import SWEEPS, plot_sweep, sweep
 
-    for kind in SWEEPS:
-        sweeps[kind] = sweep(models_sw, data, kind, "test", progress=progress, max_frames=sweep_frames)
+    for kind in (SWEEPS if sweep_levels is None else sweep_levels):
+        levels = None if sweep_levels is None else sweep_levels[kind]
+        sweeps[kind] = sweep(models_sw, data, kind, "test", levels=levels, progress=progress, max_frames=sweep_frames)
         plot_sweep(sweeps[kind], kind, out / f"sweep_{kind}.png")
-    curves = {n: [(p["level"], p["ap"]["0.7"]["global"]) for p in pts] for n, pts in sweeps["noise"].items()}
+    curves = {n: [(p["level"], p["ap"]["0.7"]["global"]) for p in pts] for n, pts in sweeps.get("noise", {}).items()}
     timings["visibility_and_sweeps_s"] = time.time() - t
     comparisons = _compare_rows(results)
     timings["total_s"] = time.time() - t0
@@ -300,7 +303,8 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         plot_detection_sequence(vis_rows, out / "fig5_detections.png", fig_cfg.data.eval_range)
     if maps is not None and maps.maps:
         plot_maps(maps.maps, out / "fig6_maps.png", fig_cfg.data.lidar_range, maps.map_agents, maps.map_gt)
-    plot_noise_curve(curves, out / "fig4_pose_noise.png")
+    if curves:
+        plot_noise_curve(curves, out / "fig4_pose_noise.png")
     slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
     vis_slim = {n: {k: r[k] for k in ("recall_by_visibility", "ap_by_distance", "num_gt", "ap")} for n, r in visibility.items()}
     write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "pose_noise_ap07_global": curves,

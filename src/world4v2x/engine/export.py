@@ -1,26 +1,35 @@
 """Exports a training checkpoint for shipping: model weights, step and config, no optimiser state.
 
-``python -m world4v2x.engine.export RUN/latest.pt checkpoints/demo/world4v2x.pt``
+``python -m world4v2x.engine.export RUN/latest.pt checkpoints/demo/world4v2x.pt [key=value ...]``
+
+Overrides are limited to what may change on a trained model (the ``eval`` whitelist, e.g.
+``model.cdr.inference_noise=false``): they are written into the shipped config.
 """
 
 from __future__ import annotations
 
 import sys
 
+from ..config import config_from_dict, config_to_dict, merge_dicts
 from ..models import build_model
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state, save_checkpoint
 
 
-def export(src, dst) -> None:
-    ck = load_checkpoint(src)
+def export(src, dst, overrides: list[str] | None = None) -> None:
+    from .demo import check_eval_overrides
+
+    ck = load_checkpoint(src, prefer="latest")
     cfg = checkpoint_config(ck)
+    if overrides:
+        raw = merge_dicts(config_to_dict(cfg), check_eval_overrides(overrides, f"{ck['path']} + command line"))
+        cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
     model = build_model(cfg)
     load_model_state(model, ck)
     save_checkpoint(dst, model=model, cfg=cfg, optimizer=None, step=ck["step"], epoch=ck["epoch"], best=ck["best"],
-                    extra=ck.get("extra", {}) | {"exported_from": str(ck["path"])})
+                    extra=ck.get("extra", {}) | {"exported_from": str(ck["path"]), "export_overrides": list(overrides or [])})
 
 
 if __name__ == "__main__":  # pragma: no cover
-    if len(sys.argv) != 3:
-        sys.exit("usage: python -m world4v2x.engine.export SRC.pt DST.pt")
-    export(sys.argv[1], sys.argv[2])
+    if len(sys.argv) < 3:
+        sys.exit("usage: python -m world4v2x.engine.export SRC.pt DST.pt [key=value ...]")
+    export(sys.argv[1], sys.argv[2], sys.argv[3:])
