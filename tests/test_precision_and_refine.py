@@ -135,7 +135,7 @@ def test_denoise_loss_enters_the_objective(cfg_of, steps):
     cfg = cfg_of("model.cdr.denoise_loss_weight=0.5", "compute.precision=fp32")
     model = build_model(cfg).train()
     terms = ClipObjective(model, cfg)(steps)
-    assert "denoise" in terms and float(terms["denoise"]) > 0
+    assert "denoise" in terms and float(terms["denoise"].detach()) > 0
     det = sum(v for k, v in terms.items() if k not in ("total", "denoise"))
     torch.testing.assert_close(terms["total"], det + terms["denoise"])
     plain = ClipObjective(build_model(cfg_of("compute.precision=fp32")).train(), cfg_of())(steps)

@@ -21,7 +21,12 @@ def export(src, dst, overrides: list[str] | None = None) -> None:
     ck = load_checkpoint(src, prefer="latest")
     cfg = checkpoint_config(ck)
     if overrides:
-        raw = merge_dicts(config_to_dict(cfg), check_eval_overrides(overrides, f"{ck['path']} + command line"))
+        # `name=...` relabels the row; everything else only as far as eval may change it
+        names = [o for o in overrides if o.startswith("name=")]
+        rest = [o for o in overrides if not o.startswith("name=")]
+        raw = merge_dicts(config_to_dict(cfg), check_eval_overrides(rest, f"{ck['path']} + command line") if rest else {})
+        if names:
+            raw["name"] = names[-1].split("=", 1)[1]
         cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
     model = build_model(cfg)
     load_model_state(model, ck)
