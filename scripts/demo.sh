@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up, simulate the demo dataset, train World4V2X, the frame-wise baseline and
-# single-agent detection, evaluate sync and async, write runs/demo/report.md.
-# Extra arguments go to `world4v2x demo` (e.g. --pretrained to skip training).
+# The main job: set up, simulate the demo test split, evaluate the shipped World4V2X, its ablations
+# and baselines (checkpoints/demo/) sync and async with paired bootstrap intervals, recall by
+# visibility and the delay / loss / noise sweeps, write runs/demo/report.md.
+# Extra arguments go to `world4v2x demo` (e.g. --train to train the recipe from scratch instead).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
