@@ -85,7 +85,7 @@ def test_opencood_range_uses_the_transmitted_pose(renamed):
         metas = {a: ds._meta(scn, a, t) for a in scn.agents}
         ego_xy = np.asarray(metas[ego]["lidar_pose"][:2])
         # put the threshold between the agents' distances so that the rule is really exercised
-        d = {a: float(np.hypot(*(ds._transmitted_pose(scn, t, a, metas, wild)[:2] - ego_xy))) for a in scn.agents if a != ego}
+        d = {a: float(np.hypot(*(ds.transmitted_pose(scn, t, a, wild, metas)[:2] - ego_xy))) for a in scn.agents if a != ego}
         thr = float(np.mean(list(d.values())))
         ds.data = dataclasses.replace(ds.data, comm_range=thr)
         s = ds.sample(scn, t, ego)

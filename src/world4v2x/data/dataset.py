@@ -380,7 +380,7 @@ class CoopDataset:
             for a in kept:
                 if a == ego:
                     continue
-                pose = self._transmitted_pose(scn, t, a, metas_t, wild)
+                pose = self.transmitted_pose(scn, t, a, wild, metas_t)
                 if float(np.hypot(*(pose[:2] - ego_xy))) <= d.comm_range:
                     members.append(a)
             return members
@@ -389,11 +389,20 @@ class CoopDataset:
         near = sorted((a for a, r in dist.items() if r <= d.comm_range), key=lambda a: (dist[a], a))
         return [ego] + near[: d.max_agents - 1]
 
-    def _transmitted_pose(self, scn: Scenario, t: int, a: int, metas_t: dict, wild: WildConfig):
-        """(true pose at t - delay, transmitted pose): non-ego agents' delayed pose plus pose noise."""
+    def _delayed_meta(self, scn: Scenario, t: int, a: int, metas_t: dict, wild: WildConfig):
+        """(frame, yaml) a non-ego agent's message of frame ``t`` comes from: t - delay, clamped."""
         ta = max(t - wild.delay_frames, 0)
-        meta = metas_t[a] if ta == t else self._meta(scn, a, ta)
-        pose = np.asarray(meta["lidar_pose"], dtype=np.float64).copy()
+        return ta, metas_t[a] if ta == t and a in metas_t else self._meta(scn, a, ta)
+
+    def transmitted_pose(self, scn: Scenario, t: int, a: int, wild: WildConfig, metas_t: dict | None = None) -> np.ndarray:
+        """The (6,) pose non-ego agent ``a`` transmits for frame ``t``: delayed and, in async, noisy."""
+        _, meta = self._delayed_meta(scn, t, a, metas_t or {}, wild)
+        return self._with_pose_noise(np.asarray(meta["lidar_pose"], dtype=np.float64), scn, t, a, wild)
+
+    def _with_pose_noise(self, true_pose: np.ndarray, scn: Scenario, t: int, a: int, wild: WildConfig) -> np.ndarray:
+        """The pose a non-ego agent transmits: its (delayed) true pose plus, in async, pose noise
+        drawn from the (seed, scenario, frame, agent) generator."""
+        pose = true_pose.copy()
         if wild.noisy:
             g = draw_rng(wild.seed, scn.name, t, a, PURPOSE_NOISE)
             pose[0] += g.normal(0.0, wild.pose_noise_xy)
@@ -427,7 +436,6 @@ class CoopDataset:
         if d.gt == "all":
             gt, ids, gt_class = self._all_gt(scn, t, ego, ego_pose, members)
 
-        delay = wild.delay_frames
         agents, dropped = [], []
         for a in members:
             is_ego = a == ego
@@ -435,10 +443,9 @@ class CoopDataset:
                 if draw_rng(wild.seed, scn.name, t, a, PURPOSE_LOSS).random() < wild.message_loss:
                     dropped.append(a)
                     continue
-            ta = t if is_ego else max(t - delay, 0)
-            meta = metas_t[a] if ta == t else self._meta(scn, a, ta)
+            ta, meta = (t, metas_t[a]) if is_ego else self._delayed_meta(scn, t, a, metas_t, wild)
             true_pose = np.asarray(meta["lidar_pose"], dtype=np.float64)
-            pose = true_pose.copy() if is_ego else self._transmitted_pose(scn, t, a, metas_t, wild)
+            pose = true_pose.copy() if is_ego else self._with_pose_noise(true_pose, scn, t, a, wild)
             agents.append(AgentFrame(a, a < 0, self._points(scn, a, ta), pose, true_pose, t - ta))
         self.stats["dropped_messages"] += len(dropped)
 

@@ -51,16 +51,23 @@ def check_eval_overrides(overrides: list[str], where: str) -> dict:
     return parsed
 
 
-def load_trained(path, overrides: list[str] | None = None, data_root: str | None = None, device=None):
-    """Checkpoint (file or run folder) -> (model on ``device``, its config with overrides applied)."""
-    ck = load_checkpoint(path, map_location="cpu")
-    cfg = checkpoint_config(ck)
-    raw = config_to_dict(cfg)
+def trained_config(ck: dict, overrides: list[str] | None = None, data_root: str | None = None, name: str | None = None):
+    """A checkpoint's stored config with eval-safe overrides (``check_eval_overrides``), the data
+    root and the row name applied, checked again as a whole."""
+    raw = config_to_dict(checkpoint_config(ck))
     if overrides:
         raw = merge_dicts(raw, check_eval_overrides(overrides, f"{ck['path']} + command line"))
     if data_root is not None:
         raw["data"]["root"] = str(data_root)
-    cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
+    if name is not None:
+        raw["name"] = name
+    return config_from_dict(raw, where=f"{ck['path']} + command line")
+
+
+def load_trained(path, overrides: list[str] | None = None, data_root: str | None = None, device=None):
+    """Checkpoint (file or run folder) -> (model on ``device``, its config with overrides applied)."""
+    ck = load_checkpoint(path, map_location="cpu")
+    cfg = trained_config(ck, overrides, data_root)
     model = build_model(cfg)
     load_model_state(model, ck)
     dev = torch.device(device) if device is not None else default_device()

@@ -10,24 +10,18 @@ from __future__ import annotations
 
 import sys
 
-from ..config import config_from_dict, config_to_dict, merge_dicts
 from ..models import build_model
-from .checkpoint import checkpoint_config, load_checkpoint, load_model_state, save_checkpoint
+from .checkpoint import load_checkpoint, load_model_state, save_checkpoint
 
 
 def export(src, dst, overrides: list[str] | None = None) -> None:
-    from .demo import check_eval_overrides
+    from .demo import trained_config
 
     ck = load_checkpoint(src, prefer="latest")
-    cfg = checkpoint_config(ck)
-    if overrides:
-        # `name=...` relabels the row; everything else only as far as eval may change it
-        names = [o for o in overrides if o.startswith("name=")]
-        rest = [o for o in overrides if not o.startswith("name=")]
-        raw = merge_dicts(config_to_dict(cfg), check_eval_overrides(rest, f"{ck['path']} + command line") if rest else {})
-        if names:
-            raw["name"] = names[-1].split("=", 1)[1]
-        cfg = config_from_dict(raw, where=f"{ck['path']} + command line")
+    # `name=...` relabels the row; everything else only as far as eval may change it
+    names = [o.split("=", 1)[1] for o in overrides or [] if o.startswith("name=")]
+    rest = [o for o in overrides or [] if not o.startswith("name=")]
+    cfg = trained_config(ck, rest, name=names[-1] if names else None)
     model = build_model(cfg)
     load_model_state(model, ck)
     save_checkpoint(dst, model=model, cfg=cfg, optimizer=None, step=ck["step"], epoch=ck["epoch"], best=ck["best"],

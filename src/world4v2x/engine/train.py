@@ -52,7 +52,7 @@ class ClipObjective(nn.Module):
         self.cfg = cfg
 
     def forward(self, steps: list) -> dict:
-        cfg, net = self.cfg, self.model
+        cfg = self.cfg
         dev = steps[0].pillars.device
         # one autocast region over the clip: bf16 weight casts are made once per clip, not per frame
         with autocast(use_bf16(cfg.compute.precision, dev), dev):
