@@ -7,6 +7,7 @@ import torch
 from world4v2x.config import load_config
 from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
 from world4v2x.engine.train import ClipObjective
+from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
 from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
@@ -94,7 +95,7 @@ def test_shapes_and_determinism(tiny_cfg, clip_steps):
     assert out.x_hat.shape == (2, d, h, w) and out.m_hat.shape == (2, 1, h, w) and out.recon.shape == (2, d, h, w)
     assert out.belief.shape == (2, tiny_cfg.model.tce.hidden_channels, h, w)
     assert out.maps["heatmap"].shape == (2, 1, h, w) and out.maps["size"].shape == (2, 3, h, w)
-    assert out.bytes_sent == [(n - 1) * (d + 1) * h * w * 4 for n in b.record_len.tolist()]
+    assert [frame_bytes(msgs) for msgs in out.messages] == [(n - 1) * (d + 1) * h * w * 4 for n in b.record_len.tolist()]
     again = model(b)
     for k in out.maps:
         torch.testing.assert_close(out.maps[k], again.maps[k], atol=0, rtol=0)  # same input, same output
@@ -128,7 +129,7 @@ def test_ablation_switches_remove_their_stage(tiny_cfg, clip_steps):
     assert out.belief is None and bool((out.m_hat == 1).all())
     single = build_model(load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.mode=single"])).eval()
     so = single(clip_steps[0])
-    assert so.bytes_sent == [0, 0]
+    assert [frame_bytes(msgs) for msgs in so.messages] == [0, 0]
     # single mode equals feeding only the ego's pillars
     b = clip_steps[0]
     ego_rows = torch.cumsum(b.record_len, 0) - b.record_len
@@ -211,7 +212,7 @@ def test_communication_warps_into_the_ego_frame(tiny_cfg, clip_steps):
     pair[0, 1, 0, 0, 3] = 2 * cell  # agent 1 of sample 0 sits two cells ahead of its ego
     x[1, 0, 5, 10] = 1.0
     x[0, 1, 3, 3] = 7.0  # the ego's own map is left as it is
-    xw, mw, valid = model.communicate(x, m, dataclasses.replace(b, pairwise_t=pair))
+    xw, mw, valid, _ = model.communicate(x, m, dataclasses.replace(b, pairwise_t=pair))
     assert xw[1, 0, 5, 12] == pytest.approx(1.0, abs=1e-5) and float(xw[1, 0].sum()) == pytest.approx(1.0, abs=1e-4)
     assert xw[0, 1, 3, 3] == 7.0
     # the two columns at the far end are not covered by agent 1's map

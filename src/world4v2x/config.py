@@ -156,10 +156,47 @@ class ComputeConfig:
 
 
 @dataclass
+class CommConfig:
+    """What every non-ego agent sends (``models/comm``); each method reads only its own keys."""
+
+    # dense: the (SOM-masked) map, or only cells with M > threshold when threshold > 0;
+    # where2comm / confidence: cells whose smoothed confidence exceeds threshold; ermvp: sampled +
+    # clustered cells; select2col: collaborator weighting/selection; cost: changed cells only
+    method: Literal["dense", "where2comm", "confidence", "ermvp", "select2col", "cost"] = "dense"
+    threshold: float = 0.0  # dense (on M), where2comm / confidence / select2col (on the confidence)
+    smooth_sigma: float = 1.0  # Gaussian smoothing of the confidence map (5x5 kernel); 0: none
+    sample_ratio: float = 0.2  # ermvp: fraction of the cells kept by the score net
+    cluster_ratio: float = 0.2  # ermvp: cluster centres per sampled cell (DPC-kNN)
+    cluster_k: int = 10  # ermvp: neighbours of the DPC-kNN density
+    change_threshold: float = 0.2  # cost: relative feature change above which a cell is re-sent
+    min_weight: float = 0.0  # select2col: collaborators whose weight (0..2) is not above it are not asked
+
+
+@dataclass
+class FusionArgs:
+    """Sizes of the learned fusion modules (``models/fusion``, ``models/baselines``); each module
+    reads only the keys it names."""
+
+    depth: int = 1  # transformer layers (v2xvit, ermvp)
+    heads: int = 4
+    dim_head: int = 16
+    mlp_dim: int = 64
+    dropout: float = 0.0
+    windows: list[int] = field(default_factory=lambda: [4, 8, 16])  # v2xvit MSwin branches; ermvp uses the first
+    scales: list[int] = field(default_factory=lambda: [1, 2, 4])  # multi-scale attention fusion (where2comm, select2col)
+    history_frames: int = 2  # the ego's own past maps fused as extra agents (select2col, cost)
+
+
+@dataclass
 class ModelConfig:
     method: str = "world4v2x"
-    mode: Literal["cooperative", "single"] = "cooperative"
+    # cooperative: intermediate fusion; single: the ego's own map; late: every agent's own
+    # detections moved into the ego frame and merged by NMS (trained as single); early: all
+    # agents' points merged in the ego frame before the encoder (the data layer merges them)
+    mode: Literal["cooperative", "single", "late", "early"] = "cooperative"
     fusion: str = "max"
+    comm: CommConfig = field(default_factory=CommConfig)
+    fusion_args: FusionArgs = field(default_factory=FusionArgs)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     som: SOMConfig = field(default_factory=SOMConfig)
     tce: TCEConfig = field(default_factory=TCEConfig)
@@ -319,6 +356,14 @@ class Config:
         ("model.cdr.denoise_loss_weight", 0.0, None, True), ("model.head.channels", 1, None, True),
         ("model.head.min_overlap", 0.0, 1.0, False), ("model.head.min_radius", 0, None, True),
         ("model.head.top_k", 1, None, True),
+        ("model.comm.threshold", 0.0, 1.0, True), ("model.comm.smooth_sigma", 0.0, None, True),
+        ("model.comm.sample_ratio", 0.0, 1.0, False), ("model.comm.cluster_ratio", 0.0, 1.0, False),
+        ("model.comm.cluster_k", 1, None, True), ("model.comm.change_threshold", 0.0, None, True),
+        ("model.comm.min_weight", 0.0, 2.0, True), ("model.fusion_args.depth", 1, None, True),
+        ("model.fusion_args.heads", 1, None, True), ("model.fusion_args.dim_head", 1, None, True),
+        ("model.fusion_args.mlp_dim", 1, None, True), ("model.fusion_args.dropout", 0.0, 1.0, True),
+        ("model.fusion_args.windows", 1, None, True), ("model.fusion_args.scales", 1, None, True),
+        ("model.fusion_args.history_frames", 0, None, True),
         ("loss.heatmap_weight", 0.0, None, True), ("loss.offset_weight", 0.0, None, True), ("loss.z_weight", 0.0, None, True),
         ("loss.size_weight", 0.0, None, True), ("loss.rot_weight", 0.0, None, True),
         ("post.score_threshold", 0.0, 1.0, True), ("post.nms_iou", 0.0, 1.0, True), ("post.nms_pre", 1, None, True),

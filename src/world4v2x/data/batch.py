@@ -7,12 +7,13 @@ pairwise transforms ``(B, L, L, 4, 4)`` from the transmitted (noisy, delayed) po
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..config import Config, WildConfig
+from ..interfaces import CoopBatch, split_by_agent  # noqa: F401  (the contract, re-exported)
 from ..geometry import pairwise_transforms
 from .dataset import PURPOSE_VOXEL, CoopDataset, Sample, draw_rng
 from .voxelize import voxelize
@@ -36,52 +37,8 @@ class FrameInput:
     seed: int
     agent_ids: list
     gt_class: np.ndarray | None = None  # (M,) visibility class per GT box (data.gt = "all")
-
-
-@dataclass
-class CoopBatch:
-    """A batch of cooperative frames (one time step).
-
-    pillars (sum P, T, 4) x, y, z, intensity in each agent's own frame; pillar_coords (sum P, 3)
-    as (agent row in the stacked batch, iy, ix); pillar_counts (sum P,); record_len (B,) agents
-    per sample; pairwise_t (B, L, L, 4, 4); ego_motion (B, 4, 4) T(ego t-1 -> ego t);
-    agent_mask / delay / is_rsu (B, L); gt_boxes (B, G, 7) ego frame at t with gt_mask, gt_ids
-    (B, G); scenario_start (B,) bool; seeds (B,) per (scenario, frame).
-    """
-
-    pillars: torch.Tensor
-    pillar_coords: torch.Tensor
-    pillar_counts: torch.Tensor
-    record_len: torch.Tensor
-    pairwise_t: torch.Tensor
-    ego_motion: torch.Tensor
-    agent_mask: torch.Tensor
-    delay: torch.Tensor
-    is_rsu: torch.Tensor
-    gt_boxes: torch.Tensor
-    gt_mask: torch.Tensor
-    gt_ids: torch.Tensor
-    scenario_start: torch.Tensor
-    seeds: torch.Tensor
-    scenario: list
-    frame: list
-    ego_id: list
-
-    def to(self, device) -> "CoopBatch":
-        kw = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            kw[f.name] = v.to(device, non_blocking=True) if torch.is_tensor(v) else v
-        return CoopBatch(**kw)
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.record_len.shape[0])
-
-
-def split_by_agent(x: torch.Tensor, record_len: torch.Tensor) -> list[torch.Tensor]:
-    """(sum N_b, ...) stacked per-agent tensor -> list of B tensors (N_b, ...)."""
-    return list(torch.split(x, [int(n) for n in record_len.tolist()], dim=0))
+    speed: np.ndarray | None = None  # (L,) km/h
+    points_sent: int = 0  # raw points the non-ego agents sent (early fusion)
 
 
 def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None = None) -> list:
@@ -92,7 +49,11 @@ def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None =
 
 
 def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
-    """Voxelises every agent of a sample in its own frame."""
+    """Voxelises every agent of a sample in its own frame; with ``model.mode: early`` (early
+    fusion) the non-ego clouds are first moved into the ego frame with the transmitted poses and
+    merged with the ego's, and the sample has one agent: the ego with the union cloud."""
+    if cfg.model.mode == "early":
+        return _early_frame(sample, cfg, rng)
     return FrameInput(
         pillars=voxelize_agents([a.points for a in sample.agents], cfg, rng),
         poses=np.stack([a.pose for a in sample.agents]),
@@ -108,6 +69,27 @@ def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None =
         seed=sample.seed,
         agent_ids=[a.agent_id for a in sample.agents],
         gt_class=sample.gt_class,
+        speed=np.array([a.speed for a in sample.agents], dtype=np.float32),
+    )
+
+
+def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
+    poses = np.stack([a.pose for a in sample.agents])
+    to_ego = pairwise_transforms(poses)[:, 0]  # (L, 4, 4) agent j -> ego
+    clouds = [sample.agents[0].points]
+    for a, t in zip(sample.agents[1:], to_ego[1:]):
+        p = np.asarray(a.points, np.float32)
+        moved = p.copy()
+        moved[:, :3] = (p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+        clouds.append(moved)
+    union = np.concatenate(clouds) if clouds else np.zeros((0, 4), np.float32)
+    ego = sample.agents[0]
+    return FrameInput(
+        pillars=voxelize_agents([union], cfg, rng), poses=poses[:1], ego_motion=sample.ego_motion,
+        delay=np.zeros(1, np.int64), is_rsu=np.array([ego.is_rsu]), gt_boxes=sample.gt_boxes.astype(np.float32),
+        gt_ids=sample.gt_ids.astype(np.int64), scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
+        scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=sample.gt_class,
+        speed=np.array([ego.speed], np.float32), points_sent=int(sum(len(c) for c in clouds[1:])),
     )
 
 
@@ -128,6 +110,7 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
     mask = np.zeros((b, lmax), bool)
     delay = np.zeros((b, lmax), np.int64)
     rsu = np.zeros((b, lmax), bool)
+    speed = np.zeros((b, lmax), np.float32)
     gt = np.zeros((b, gmax, 7), np.float32)
     gmask = np.zeros((b, gmax), bool)
     gids = np.full((b, gmax), -1, np.int64)
@@ -137,6 +120,8 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
         mask[i, :n] = True
         delay[i, :n] = f.delay
         rsu[i, :n] = f.is_rsu
+        if f.speed is not None:
+            speed[i, :n] = f.speed
         m = len(f.gt_boxes)
         gt[i, :m], gmask[i, :m], gids[i, :m] = f.gt_boxes, True, f.gt_ids
     t = torch.from_numpy
@@ -158,6 +143,9 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
         scenario=[f.scenario for f in frames],
         frame=[f.frame for f in frames],
         ego_id=[f.ego_id for f in frames],
+        speed=t(speed),
+        agent_ids=[list(f.agent_ids) for f in frames],
+        points_sent=torch.tensor([f.points_sent for f in frames], dtype=torch.long),
     )
 
 

@@ -169,6 +169,14 @@ def _check_meta(meta, path: Path) -> dict:
     return meta
 
 
+def _speed(meta: dict, scn, agent: int, t: int) -> float:
+    """The frame yaml's ``ego_speed`` (km/h; RSUs and files without it: 0), checked finite."""
+    v = meta.get("ego_speed", 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise DatasetError(f"{scn.path}/{agent}/{scn.stems[t]}.yaml: 'ego_speed' must be a finite number (km/h), got {v!r}")
+    return float(v)
+
+
 def load_meta(path: Path, use_cache: bool = True) -> dict:
     """Frame yaml (or its JSON cache) -> dict with ``lidar_pose`` and ``vehicles`` (int keys)."""
     cache = path.with_suffix(".json")
@@ -254,6 +262,7 @@ class AgentFrame:
     pose: np.ndarray  # (6,) pose as transmitted: delayed and (async) noisy
     true_pose: np.ndarray  # (6,) pose at the frame the data comes from, without noise
     delay: int  # frames
+    speed: float = 0.0  # km/h at the frame the data comes from (the yaml's ``ego_speed``; 0 if absent)
 
 
 @dataclass
@@ -446,7 +455,8 @@ class CoopDataset:
             ta, meta = (t, metas_t[a]) if is_ego else self._delayed_meta(scn, t, a, metas_t, wild)
             true_pose = np.asarray(meta["lidar_pose"], dtype=np.float64)
             pose = true_pose.copy() if is_ego else self._with_pose_noise(true_pose, scn, t, a, wild)
-            agents.append(AgentFrame(a, a < 0, self._points(scn, a, ta), pose, true_pose, t - ta))
+            agents.append(AgentFrame(a, a < 0, self._points(scn, a, ta), pose, true_pose, t - ta,
+                                     _speed(meta, scn, a, ta)))
         self.stats["dropped_messages"] += len(dropped)
 
         if t > 0:

@@ -12,7 +12,7 @@ import torch
 
 from ..config import Config, WildConfig
 from ..data import CoopDataset, StreamDataset, collate
-from ..eval import evaluate, postprocess, summarize_comm, temporal_stability
+from ..eval import evaluate, frame_bytes, postprocess, summarize_comm, temporal_stability
 from ..models.heads import decode_boxes
 
 log = logging.getLogger(__name__)
@@ -22,7 +22,8 @@ def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndar
     """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
     p = cfg.post
     res = []
-    for boxes, scores in decode_boxes(out.maps, model.grid, cfg.model.head.top_k):
+    raw = out.boxes if out.boxes is not None else decode_boxes(out.maps, model.grid, cfg.model.head.top_k)
+    for boxes, scores in raw:
         b, s = postprocess(
             boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),
             score_threshold=p.score_threshold, nms_iou=p.nms_iou, nms_pre=p.nms_pre,
@@ -67,7 +68,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         lat.append(1000.0 * (time.perf_counter() - t0))
-        nbytes.append(out.bytes_sent[0])
+        nbytes.append(frame_bytes(out.messages[0]))
         frames.append({"pred_boxes": boxes, "pred_scores": scores, "gt_boxes": fin.gt_boxes.astype(np.float64),
                        "gt_ids": fin.gt_ids, "scenario": fin.scenario, "frame": fin.frame, "gt_class": fin.gt_class})
         if keep_outputs is not None:

@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from ..interfaces import Message
+
 
 def message_bytes(shape, dtype: torch.dtype, mask: torch.Tensor | None = None) -> int:
     """Bytes of one transmitted BEV message ``(C, H, W)`` of ``dtype``.
@@ -19,6 +21,16 @@ def message_bytes(shape, dtype: torch.dtype, mask: torch.Tensor | None = None) -
         return c * h * w * item
     cells = int((mask != 0).sum())
     return cells * c * item + math.ceil(h * w / 8)
+
+
+def message_nbytes(msg: Message) -> int:
+    """Bytes of one reported message: its values plus its sparse-position bookkeeping."""
+    return int(msg.values) * int(msg.itemsize) + math.ceil(int(msg.index_bits) / 8)
+
+
+def frame_bytes(messages: list) -> int:
+    """Bytes all non-ego agents of one sample sent this frame (``ModelOutput.messages[b]``)."""
+    return sum(message_nbytes(m) for m in messages if m is not None)
 
 
 def summarize_comm(bytes_per_frame: list[float]) -> dict:

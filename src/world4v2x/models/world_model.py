@@ -1,9 +1,13 @@
 """World4V2X: the one composition file. ``forward`` reads in the order of DESIGN.md section 2.
 
-PointPillars (per agent, own frame) -> SOM -> V2X warp into the ego frame -> validity-aware
-aggregation (X^, M^, U^) -> TCE memory (ego-motion-warped) -> CDR deterministic diffusion ->
-CenterPoint head. ``som``, ``tce`` and ``cdr`` switch their stage off; with all three off this
-is the frame-wise max-fusion baseline; ``mode: single`` uses the ego's own map only.
+PointPillars (per agent, own frame) -> SOM -> communication (what is sent) -> V2X warp into the
+ego frame -> validity-aware aggregation (X^, M^, U^) -> TCE memory (ego-motion-warped) -> CDR
+deterministic diffusion -> CenterPoint head. ``som``, ``tce`` and ``cdr`` switch their stage off;
+with all three off this is the frame-wise max-fusion baseline. The comparison methods of
+``models/baselines`` are the same composition with another registered communication module
+(``model.comm.method``) and fusion module (``model.fusion``); ``mode: single`` uses the ego's own
+map only, ``mode: late`` fuses every agent's own detections by NMS in the ego frame (trained as
+single), ``mode: early`` gets one merged point cloud per sample from the data layer.
 """
 
 from __future__ import annotations
@@ -15,13 +19,13 @@ import torch
 import torch.nn as nn
 
 from ..config import Config
-from ..data.batch import CoopBatch, split_by_agent
-from ..eval.comm import message_bytes
 from ..geometry.warp import warp_bev, warp_with_validity
+from ..interfaces import CoopBatch, Message, feature_message, split_by_agent
 from ..precision import autocast, full_precision, use_bf16
+from .comm import CommContext, build_comm
 from .encoder import PointPillars
-from .fusion import build_fusion
-from .heads import BEVGrid, CenterPointHead
+from .fusion import FusionContext, build_fusion
+from .heads import BEVGrid, CenterPointHead, decode_boxes
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
 from .refine import DDIMScheduler, build_denoiser
@@ -59,16 +63,24 @@ class StageTimer:
 class WorldState:
     """Recurrent state carried between frames, in the ego frame of the last frame.
 
-    hidden: per ConvGRU layer (B, Ch, H, W); recon: F(t-1) (B, D, H, W); keys: (scenario, ego) per
-    sample, to reset when either changes.
+    hidden: per ConvGRU layer (B, Ch, H, W) (TCE); recon: F(t-1) (B, D, H, W) (TCE); keys:
+    (scenario, ego) per sample, to reset when either changes; history: the ego's own maps of the
+    previous frames, newest first, (B, D, H, W) each, with history_valid (B, K) (fusions with
+    ``history_frames``); memory: per sample, agent id -> (D, H, W) the last map received from it
+    (stateful communication, e.g. CoST).
     """
 
     hidden: list
-    recon: torch.Tensor
+    recon: torch.Tensor | None
     keys: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+    history_valid: torch.Tensor | None = None
+    memory: list | None = None
 
     def detach(self) -> "WorldState":
-        return WorldState([h.detach() for h in self.hidden], self.recon.detach(), list(self.keys))
+        return WorldState([h.detach() for h in self.hidden], None if self.recon is None else self.recon.detach(),
+                          list(self.keys), [h.detach() for h in self.history], self.history_valid,
+                          None if self.memory is None else [{k: v.detach() for k, v in d.items()} for d in self.memory])
 
 
 @dataclass
@@ -80,17 +92,23 @@ class ModelOutput:
     m_hat: torch.Tensor  # (B, 1, H, W) aggregated observability
     belief: torch.Tensor | None  # (B, Ch, H, W) temporal belief h (None without TCE)
     recon: torch.Tensor  # (B, D, H, W) what the head saw: F(t) (or X^ without CDR)
-    bytes_sent: list  # per sample: bytes all non-ego agents transmitted this frame
-    state: WorldState | None  # None for models without memory (TCE off)
+    messages: list  # per sample: the Message of every non-ego agent (eval.comm counts the bytes)
+    state: WorldState | None  # None for models without memory
     # training only, with model.cdr.denoise_loss_weight > 0: the denoising loss of this frame
     denoise_loss: torch.Tensor | None = None
+    # late fusion only: per sample (boxes (K, 7), scores (K,)) of all agents in the ego frame,
+    # before NMS; evaluation post-processes these instead of decoding ``maps``
+    boxes: list | None = None
 
 
 class World4V2X(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         m, d = cfg.model, cfg.data
+        self.mode = m.mode
         self.single = m.mode == "single"
+        self.top_k = m.head.top_k
+        self.late_score_threshold = cfg.post.score_threshold  # late fusion sends boxes above it
         r = d.lidar_range
         self.bev_range = (r[0], r[1], r[3], r[4])
         h, w = cfg.bev_shape
@@ -106,7 +124,9 @@ class World4V2X(nn.Module):
         ch = self.encoder.out_channels
         self.channels = ch
         self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size, enabled=m.som.enabled)
-        self.fusion = build_fusion(m.fusion, ch)
+        self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
+        self.fusion = build_fusion(m.fusion, ch, m.fusion_args)
+        self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
                                        gru_layers=m.tce.gru_layers)
@@ -143,36 +163,52 @@ class World4V2X(nn.Module):
         dev = batch.pillars.device
         bf16 = use_bf16(self.precision, dev)
         with autocast(bf16, dev):
+            if self.mode == "late" and not self.training:
+                return self._late(batch, bf16)
             return self._forward(batch, state, bf16, lambda: full_precision(dev))
 
+    @property
+    def stateful(self) -> bool:
+        """Whether frames depend on earlier frames (memory, history or a receiver memory)."""
+        return self.tce is not None or self.history_frames > 0 or getattr(self.comm, "stateful", False)
+
     def _forward(self, batch: CoopBatch, state: WorldState | None, bf16: bool, fp32) -> ModelOutput:
-        if self.single:
+        if self.single or self.mode == "late":  # late fusion trains the single-agent detector
             batch = ego_only(batch)
         rows = int(batch.record_len.sum())
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
         with self.timer("encoder"):
             x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
                              channels_last=bf16 and self.channels_last).float()
+        if self.stateful:
+            with fp32():
+                state = self._prepare_state(state, batch, x)
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
         with self.timer("som"):
             x, m, _ = self.som(x)
-        # 3. communication: warp X_j and M_j into the ego frame with T(j -> ego)
-        with self.timer("communication"), fp32():
-            xw, mw, valid = self.communicate(x, m, batch)
+        own = x[self._ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
+        # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
+        with self.timer("communication"):
+            xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32)
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
         with self.timer("fusion"):
-            x_hat = self.fusion(xw, valid, batch.record_len).float()
+            if getattr(self.fusion, "uses_context", False):
+                ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
+                                    batch.agent_rows("speed").to(x.device),
+                                    state.history if state is not None else [],
+                                    state.history_valid if state is not None else None, comm.aux)
+                x_hat = self.fusion(xw, valid, batch.record_len, ctx=ctx).float()
+            else:
+                x_hat = self.fusion(xw, valid, batch.record_len).float()
             m_hat = self._max_mask(mw, valid, batch.record_len)
             u_hat = 1.0 - m_hat
         # 5. TCE: warp H(t-1), F(t-1) by the ego motion; h = Phi(H, X^, F); H(t) = ConvGRU(H, h)
         with self.timer("tce"):
             if self.tce is not None:
-                with fp32():
-                    state = self._prepare_state(state, batch, x_hat)
                 belief, hidden = self.tce(state.hidden, x_hat, state.recon)
                 belief, hidden = belief.float(), [hl.float() for hl in hidden]
             else:
-                belief = None  # no memory: nothing to carry or warp
+                belief, hidden = None, []  # no memory: nothing to carry or warp
         # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
         denoise_loss = None
         with self.timer("cdr"):
@@ -186,26 +222,63 @@ class World4V2X(nn.Module):
         # 7. CenterPoint head on F(t)
         with self.timer("head"):
             maps = {k: v.float() for k, v in self.head(f).items()}
-        new_state = WorldState(hidden, f, state.keys) if self.tce is not None else None
-        return ModelOutput(maps, x_hat, m_hat, belief, f, self._bytes(batch, x), new_state, denoise_loss)
+        new_state = None
+        if self.stateful:
+            hist, hvalid = state.history, state.history_valid
+            if self.history_frames > 0:
+                hist = [own.float()] + hist[: self.history_frames - 1]
+                hvalid = torch.cat([torch.ones_like(hvalid[:, :1]), hvalid[:, :-1]], dim=1)
+            new_state = WorldState(hidden, f if self.tce is not None else None, state.keys, hist, hvalid,
+                                   comm.memory if comm.memory is not None else state.memory)
+        return ModelOutput(maps, x_hat, m_hat, belief, f, self._messages(batch, comm.messages), new_state, denoise_loss)
 
     # ------------------------------------------------------------------------------------------
-    def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch):
-        """Warps every non-ego map (and its M) into its ego's frame; returns (x, m, valid)."""
+    @staticmethod
+    def _ego_rows(batch: CoopBatch) -> torch.Tensor:
+        return (torch.cumsum(batch.record_len, 0) - batch.record_len).to(batch.pillars.device)
+
+    def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch, state: WorldState | None = None, fp32=None):
+        """What every non-ego agent sends (``self.comm``), warped into its ego's frame.
+
+        A sender-frame module runs before the warp, an ego-frame module after it. Returns (x, m,
+        valid, CommResult) with x / m / valid (sum N, ., H, W) in the ego frame; the result's
+        per-agent ``aux`` maps are warped with x."""
+        fp32 = fp32 or (lambda: full_precision(x.device))
+        rows = x.shape[0]
+        is_ego = torch.zeros(rows, dtype=torch.bool, device=x.device)
+        is_ego[self._ego_rows(batch)] = True
+        ctx = CommContext(confidence=self.head.heatmap, batch=batch)
+        res = None
+        if self.comm.frame == "sender":
+            res = self.comm(x, m, is_ego, ctx)
+            x, m = res.x.float(), res.m.float()
         n = batch.record_len.tolist()
         t = torch.cat([batch.pairwise_t[b, :k, 0] for b, k in enumerate(n)])  # (rows, 4, 4): j -> ego
-        is_ego = torch.zeros(len(t), dtype=torch.bool, device=x.device)
-        is_ego[torch.cumsum(batch.record_len, 0) - batch.record_len] = True
-        valid = torch.ones((len(t), 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
+        valid = torch.ones((rows, 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
+        spatial = [k for k, v in (res.aux.items() if res is not None else ())
+                   if torch.is_tensor(v) and v.dim() == 4 and v.shape[0] == rows]
         if bool((~is_ego).any()):
             others = ~is_ego
-            packed = torch.cat([x[others], m[others]], dim=1)
-            warped, ok = warp_with_validity(packed, t[others], self.bev_range)
-            x = x.clone()
-            m = m.clone()
-            x[others], m[others] = warped[:, : x.shape[1]], warped[:, x.shape[1] :]
+            parts = [x[others], m[others]] + [res.aux[k][others].float() for k in spatial]
+            sizes = [p.shape[1] for p in parts]
+            with fp32():
+                warped, ok = warp_with_validity(torch.cat(parts, dim=1), t[others], self.bev_range)
+            pieces = torch.split(warped, sizes, dim=1)
+            x, m = x.clone(), m.clone()
+            x[others], m[others] = pieces[0], pieces[1]
+            for k, piece in zip(spatial, pieces[2:]):
+                full = res.aux[k].float().clone()
+                full[others] = piece
+                res.aux[k] = full
             valid[others] = ok
-        return x, m, valid
+        if self.comm.frame == "ego":
+            ctx.valid = valid
+            ctx.memory = state.memory if state is not None else None
+            res = self.comm(x, m, is_ego, ctx)
+            x, m = res.x.float(), res.m.float()
+            if res.valid is not None:
+                valid = res.valid
+        return x, m, valid, res
 
     @staticmethod
     def _max_mask(m: torch.Tensor, valid: torch.Tensor, record_len: torch.Tensor) -> torch.Tensor:
@@ -214,24 +287,44 @@ class World4V2X(nn.Module):
             out.append((ms * vs.to(ms.dtype)).amax(dim=0))
         return torch.stack(out)
 
-    def _prepare_state(self, state: WorldState | None, batch: CoopBatch, x_hat: torch.Tensor) -> WorldState:
-        """Zero state at a scenario start / ego change; otherwise warped by the ego motion."""
-        b, _, h, w = x_hat.shape
+    def _prepare_state(self, state: WorldState | None, batch: CoopBatch, x: torch.Tensor) -> WorldState:
+        """Zero state at a scenario start / ego change; otherwise warped by the ego motion.
+        ``x`` (sum N, D, H, W) gives the map size."""
+        b = batch.batch_size
+        _, d, h, w = x.shape
         keys = list(zip(batch.scenario, batch.ego_id))
-        n_layers = self.tce.gru_layers
-        ch = self.cond_channels
-        if state is None or state.recon.shape[0] != b:
-            hidden = [x_hat.new_zeros((b, ch, h, w)) for _ in range(n_layers)]
-            return WorldState(hidden, x_hat.new_zeros(x_hat.shape), keys)
-        reset = batch.scenario_start.to(x_hat.device).clone()
-        for i, k in enumerate(keys):
-            if i >= len(state.keys) or state.keys[i] != k:
+        ch, k = self.cond_channels, self.history_frames
+        if state is None or len(state.keys) != b:
+            hidden = [x.new_zeros((b, ch, h, w)) for _ in range(self.tce.gru_layers)] if self.tce is not None else []
+            recon = x.new_zeros((b, d, h, w)) if self.tce is not None else None
+            history = [x.new_zeros((b, d, h, w)) for _ in range(k)]
+            hvalid = torch.zeros((b, k), dtype=torch.bool, device=x.device)
+            return WorldState(hidden, recon, keys, history, hvalid, [{} for _ in range(b)])
+        reset = batch.scenario_start.to(x.device).clone()
+        for i, key in enumerate(keys):
+            if state.keys[i] != key:
                 reset[i] = True
-        keep = (~reset).to(x_hat.dtype)[:, None, None, None]
+        keep = (~reset).to(x.dtype)[:, None, None, None]
         motion = batch.ego_motion
-        hidden = [warp_bev(hl, motion, self.bev_range) * keep for hl in state.hidden]
-        recon = warp_bev(state.recon, motion, self.bev_range) * keep
-        return WorldState(hidden, recon, keys)
+
+        def move(t):
+            return warp_bev(t, motion, self.bev_range) * keep
+
+        hidden = [move(hl) for hl in state.hidden]
+        recon = move(state.recon) if state.recon is not None else None
+        history = [move(hl) for hl in state.history]
+        hvalid = state.history_valid & ~reset[:, None] if state.history_valid is not None else None
+        memory = None
+        if state.memory is not None:
+            memory = []
+            for i, mem in enumerate(state.memory):
+                if bool(reset[i]) or not mem:
+                    memory.append({})
+                    continue
+                ids = list(mem)
+                moved = warp_bev(torch.stack([mem[a] for a in ids]), motion[i:i + 1].expand(len(ids), 4, 4), self.bev_range)
+                memory.append(dict(zip(ids, moved)))
+        return WorldState(hidden, recon, keys, history, hvalid, memory)
 
     def refine(self, x_hat, cond, m_hat, u_hat, seeds, fp32=None):
         """CDR. Training: s ~ U{1..S}, global RNG noise. Inference: s = S, noise seeded per (scene,
@@ -277,14 +370,47 @@ class World4V2X(nn.Module):
             f0 = f0 * scale
         return f0, loss
 
-    def _bytes(self, batch: CoopBatch, x: torch.Tensor) -> list:
-        """Bytes the non-ego agents of each sample send: X_j * M_j, plus M_j when SOM is on."""
+    def _messages(self, batch: CoopBatch, per_row: list) -> list:
+        """Per stacked row messages -> per sample the list of what its non-ego agents sent
+        (early fusion: the raw points, 4 fp32 values each)."""
+        if self.mode == "early":
+            return [[Message("points", 4 * int(p), 4)] if int(p) else [] for p in batch.points_sent.tolist()]
         if self.single:
-            return [0] * batch.batch_size
-        per = message_bytes(x.shape[1:], x.dtype)
-        if self.som.enabled:
-            per += message_bytes((1, *x.shape[-2:]), x.dtype)
-        return [(int(n) - 1) * per for n in batch.record_len.tolist()]
+            return [[] for _ in range(batch.batch_size)]
+        out, row = [], 0
+        for n in batch.record_len.tolist():
+            out.append([msg for msg in per_row[row:row + n] if msg is not None])
+            row += n
+        return out
+
+    def _late(self, batch: CoopBatch, bf16: bool) -> ModelOutput:
+        """Late fusion at inference: every agent runs the single-agent detector on its own map;
+        the boxes above the score threshold (what it sends: 7 box values + 1 score, fp32) are
+        moved into the ego frame with the transmitted pose and merged with the ego's; evaluation
+        then runs the one NMS across agents."""
+        rows = int(batch.record_len.sum())
+        x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
+                         channels_last=bf16 and self.channels_last).float()
+        x, m, _ = self.som(x)
+        maps = {k: v.float() for k, v in self.head(x).items()}
+        dets = decode_boxes(maps, self.grid, self.top_k)
+        starts = self._ego_rows(batch).tolist()
+        boxes, messages = [], []
+        for b, (s, n) in enumerate(zip(starts, batch.record_len.tolist())):
+            bs, ss, msgs = [], [], []
+            for j in range(n):
+                bx, sc = dets[s + j]
+                if j > 0:
+                    keep = sc >= self.late_score_threshold
+                    bx, sc = transform_boxes_torch(bx[keep], batch.pairwise_t[b, j, 0].to(bx.dtype)), sc[keep]
+                    msgs.append(Message("boxes", 8 * len(sc), 4))
+                bs.append(bx)
+                ss.append(sc)
+            boxes.append((torch.cat(bs), torch.cat(ss)))
+            messages.append(msgs)
+        ego = {k: v[starts] for k, v in maps.items()}
+        x0 = x[starts]
+        return ModelOutput(ego, x0, m[starts], None, x0, messages, None, None, boxes)
 
     # -- streaming interface ----------------------------------------------------------------------
     def reset(self) -> None:
@@ -311,5 +437,15 @@ def ego_only(batch: CoopBatch) -> CoopBatch:
     kw = dict(batch.__dict__)
     kw.update(pillars=batch.pillars[keep], pillar_coords=coords, pillar_counts=batch.pillar_counts[keep],
               record_len=torch.ones_like(batch.record_len), pairwise_t=batch.pairwise_t[:, :1, :1],
-              agent_mask=batch.agent_mask[:, :1], delay=batch.delay[:, :1], is_rsu=batch.is_rsu[:, :1])
+              agent_mask=batch.agent_mask[:, :1], delay=batch.delay[:, :1], is_rsu=batch.is_rsu[:, :1],
+              speed=batch.speed[:, :1] if batch.speed is not None else None,
+              agent_ids=[ids[:1] for ids in batch.agent_ids])
     return CoopBatch(**kw)
+
+
+def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(K, 7) boxes moved by a rigid (4, 4) transform whose rotation is a yaw (the BEV warp's
+    convention): centres rotated and translated, yaw increased by the transform's yaw."""
+    centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
+    yaw = boxes[:, 6] + torch.atan2(t[1, 0], t[0, 0])
+    return torch.cat([centre, boxes[:, 3:6], yaw[:, None]], dim=1)

@@ -2,7 +2,11 @@
 
 ``forward(x, valid, record_len) -> (B, C, H, W)`` with ``x`` (sum N, C, H, W) already in the ego
 frame, ``valid`` (sum N, 1, H, W) bool (cells the agent's map covers), agent 0 of each sample the
-ego. Register new methods with ``@register_fusion("name")``.
+ego. A module that also needs the agents' delay / type / speed, the ego's history or what the
+communication stage produced sets ``uses_context = True`` and gets ``ctx=FusionContext``; one
+that keeps the ego's past maps sets ``history_frames``. Register new methods with
+``@register_fusion("name")``; a module reads only the ``model.fusion_args`` keys it lists in
+``CONFIG_KEYS``.
 """
 
 from __future__ import annotations
@@ -10,9 +14,26 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ...data.batch import split_by_agent
+from dataclasses import dataclass, field
+
+from ...interfaces import split_by_agent
 
 FUSIONS: dict = {}
+
+
+@dataclass
+class FusionContext:
+    """Per stacked agent row (sum N,): delay (frames), is_rsu (bool), speed (km/h); history: the
+    ego's own maps of the previous frames, newest first, each (B, C, H, W) in the current ego
+    frame, with history_valid (B, K) (False before the scenario had that many frames); aux: maps
+    of the communication stage (``confidence`` (sum N, 1, H, W), ``weight`` (sum N,), ...)."""
+
+    delay: torch.Tensor
+    is_rsu: torch.Tensor
+    speed: torch.Tensor
+    history: list = field(default_factory=list)
+    history_valid: torch.Tensor | None = None
+    aux: dict = field(default_factory=dict)
 
 
 def register_fusion(name: str):
@@ -25,10 +46,26 @@ def register_fusion(name: str):
     return deco
 
 
-def build_fusion(name: str, channels: int) -> nn.Module:
+def build_fusion(name: str, channels: int, args=None) -> nn.Module:
+    """``args`` is ``model.fusion_args``: the module gets the keys its ``CONFIG_KEYS`` names."""
     if name not in FUSIONS:
-        raise KeyError(f"unknown fusion '{name}' (registered: {', '.join(sorted(FUSIONS))})")
-    return FUSIONS[name](channels=channels)
+        raise KeyError(f"model.fusion '{name}' is not registered (known: {', '.join(sorted(FUSIONS))})")
+    cls = FUSIONS[name]
+    keys = getattr(cls, "CONFIG_KEYS", ())
+    if keys and args is None:
+        raise ValueError(f"fusion '{name}' needs model.fusion_args ({', '.join(keys)})")
+    return cls(channels=channels, **{k: getattr(args, k) for k in keys})
+
+
+def attention_over_agents(xs: torch.Tensor, vs: torch.Tensor, scale: float) -> torch.Tensor:
+    """AttFuse's parameter-free per-cell attention of one sample: (N, C, H, W) maps and (N, 1,
+    H, W) validity -> (C, H, W), the ego's row of softmax(Q K^T / sqrt(C)) V with Q = K = V."""
+    n, c, h, w = xs.shape
+    v = xs.flatten(2).permute(2, 0, 1)  # (HW, N, C)
+    score = torch.bmm(v[:, :1], v.transpose(1, 2)) * scale  # ego query: (HW, 1, N)
+    mask = vs.flatten(2).permute(2, 1, 0)  # (HW, 1, N)
+    att = torch.nan_to_num(torch.softmax(score.masked_fill(~mask, float("-inf")), dim=-1), nan=0.0)
+    return torch.bmm(att, v)[:, 0].permute(1, 0).reshape(c, h, w)
 
 
 @register_fusion("max")

@@ -25,3 +25,8 @@ class CenterPointHead(nn.Module):
         """(B, D, H, W) -> dict of raw maps (B, k, H, W); the heatmap as logits."""
         y = self.shared(x)
         return {name: head(y) for name, head in self.heads.items()}
+
+    def heatmap(self, x: torch.Tensor) -> torch.Tensor:
+        """(n, D, H, W) -> (n, 1, H, W) heatmap logits only: the single-agent confidence map
+        that Where2comm-style communication computes on each agent's own map."""
+        return self.heads["heatmap"](self.shared(x))

@@ -1,0 +1,6 @@
+# Confidence-V2X at OPV2V scale, REBUILT FROM A ONE-LINE DESCRIPTION.
+base: opv2v_maxfuse.yaml
+name: confidence_v2x-opv2v
+model:
+  fusion: confidence_v2x
+  comm: {method: confidence, threshold: 0.05}

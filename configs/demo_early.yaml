@@ -1,0 +1,7 @@
+# Early fusion: every agent's raw points moved into the ego frame and merged before the encoder.
+base: demo_maxfuse.yaml
+name: early-demo
+data:
+  max_pillars: 12000  # the union cloud of up to 4 agents
+model:
+  mode: early

@@ -1,0 +1,6 @@
+# Where2comm at OPV2V scale (threshold 0.01, Gaussian k5 sigma 1).
+base: opv2v_maxfuse.yaml
+name: where2comm-opv2v
+model:
+  fusion: where2comm
+  comm: {method: where2comm, threshold: 0.01, smooth_sigma: 1.0}

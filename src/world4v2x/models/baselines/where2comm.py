@@ -1,0 +1,66 @@
+"""Where2comm (NeurIPS 2022): spatial-confidence-aware communication + multi-scale attention fusion.
+
+Communication (``model.comm.method: where2comm``, sender frame): the confidence map is the
+detection heatmap of each agent's own map (the single-agent head, shared with the fused head as
+in OpenCOOD's port), sigmoid, Gaussian-smoothed (k5, sigma ``smooth_sigma``); a non-ego agent sends
+only the cells above ``threshold`` (inference) or a random top-K of them (training, the
+released code's proxy). Bytes = selected cells x C fp32 + a 1-bit occupancy map.
+Fusion (``model.fusion: where2comm``): AttFuse's per-cell attention at several scales of the
+warped maps (average-pooled by ``fusion_args.scales``), upsampled and merged by a 1x1 conv. The
+released code fuses at the backbone's three levels; here the levels are poolings of the one
+shared encoder output, so that every row of Table 1 has the same encoder.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ...interfaces import feature_message, split_by_agent
+from ..comm import CommContext, CommResult, ConfidenceMap, register_comm, select_cells
+from ..fusion import attention_over_agents, register_fusion
+
+
+@register_comm("where2comm")
+class Where2commComm(nn.Module):
+    frame = "sender"
+    CONFIG_KEYS = ("threshold", "smooth_sigma")
+
+    def __init__(self, *, channels: int, som: bool, threshold: float = 0.01, smooth_sigma: float = 1.0):
+        super().__init__()
+        self.channels, self.threshold = channels, threshold
+        self.conf = ConfidenceMap(smooth_sigma)
+
+    def forward(self, x, m, is_ego, ctx: CommContext) -> CommResult:
+        with torch.no_grad():
+            conf = self.conf(ctx.confidence(x))
+            sel = select_cells(conf, self.threshold, self.training)
+            sel[is_ego] = 1.0
+        cells = sel.flatten(1).sum(1).long().tolist()
+        hw = x.shape[-2] * x.shape[-1]
+        msgs = [None if bool(e) else feature_message(self.channels, cells[i], hw, torch.float32, True)
+                for i, e in enumerate(is_ego.tolist())]
+        return CommResult(x * sel, m * sel, msgs, aux={"confidence": conf, "selected": sel})
+
+
+@register_fusion("where2comm")
+class MultiScaleAttentionFusion(nn.Module):
+    CONFIG_KEYS = ("scales",)
+
+    def __init__(self, *, channels: int, scales=(1, 2, 4)):
+        super().__init__()
+        self.scales = [int(s) for s in scales]
+        self.scale = channels**-0.5
+        self.merge = nn.Conv2d(channels * len(self.scales), channels, 1)
+
+    def forward(self, x, valid, record_len):
+        h, w = x.shape[-2:]
+        outs = []
+        for s in self.scales:
+            xs = F.avg_pool2d(x, s, ceil_mode=True) if s > 1 else x
+            vs = F.max_pool2d(valid.float(), s, ceil_mode=True).bool() if s > 1 else valid
+            fused = torch.stack([attention_over_agents(a, v, self.scale)
+                                 for a, v in zip(split_by_agent(xs, record_len), split_by_agent(vs, record_len))])
+            outs.append(F.interpolate(fused, size=(h, w), mode="nearest") if s > 1 else fused)
+        return self.merge(torch.cat(outs, dim=1))

@@ -1,0 +1,285 @@
+"""The comparison methods of Table 1 (models/baselines): each builds from its shipped config,
+runs, is deterministic, trains every parameter, and has its own mechanism checked."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from world4v2x.config import config_to_dict, load_config
+from world4v2x.data import ClipDataset, CoopDataset, collate_clips
+from world4v2x.engine.evaluate import boxes_from_output
+from world4v2x.engine.train import ClipObjective
+from world4v2x.eval import frame_bytes, message_nbytes
+from world4v2x.interfaces import CoopBatch
+from world4v2x.models import build_model, ego_only
+from world4v2x.models.baselines.cost import CoSTComm
+from world4v2x.models.baselines.ermvp import ERMVPComm, dpc_knn
+from world4v2x.models.baselines.where2comm import Where2commComm
+from world4v2x.models.comm import CommContext, DenseComm
+from world4v2x.models.fusion import FusionContext, build_fusion
+
+METHODS = ("late", "early", "maxfuse", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
+
+
+def _flat(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def method_cfg(name, root, extra=()):
+    """The tiny sizes with the method's stages exactly as its shipped ``demo_<name>`` config sets them."""
+    shipped = config_to_dict(load_config(f"demo_{name}"))["model"]
+    over = [f"data.root={root}", "model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false",
+            f"model.mode={shipped['mode']}", f"model.fusion={shipped['fusion']}"]
+    for key in ("comm", "fusion_args"):
+        over += [f"model.{key}.{k}={v}" for k, v in _flat(shipped[key])]
+    return load_config("tiny", over + list(extra))
+
+
+def clips(cfg, rsu_ego=False):
+    base = CoopDataset(cfg.data, dataclasses.replace(cfg.wild, setting="async"), "train")
+    ds = ClipDataset(base, cfg)
+    steps = collate_clips([ds[0], ds[1]])
+    # one collaborator flagged as an RSU, so that the type-specific weights are exercised
+    out = []
+    for b in steps:
+        rsu = b.is_rsu.clone()
+        if rsu.shape[1] > 1:
+            rsu[:, 1] = True
+        if rsu_ego:  # the first sample's ego is an RSU (V2XSet tests RSU egos too)
+            rsu[0, 0] = True
+        out.append(dataclasses.replace(b, is_rsu=rsu))
+    return out
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_method_runs_is_deterministic_and_reports_what_it_sends(name, tiny_data):
+    cfg = method_cfg(name, tiny_data)
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    steps = clips(cfg)
+    h, w = cfg.bev_shape
+
+    def stream():
+        model.reset()
+        return [model.step(b) for b in steps]
+
+    first, again = stream(), stream()
+    for b, o1, o2 in zip(steps, first, again):
+        assert o1.maps["heatmap"].shape == (b.batch_size, 1, h, w)
+        for k in o1.maps:
+            torch.testing.assert_close(o1.maps[k], o2.maps[k], atol=0, rtol=0)
+        assert len(o1.messages) == b.batch_size
+        for msgs, n, sent in zip(o1.messages, b.record_len.tolist(), b.points_sent.tolist()):
+            expected = (1 if sent else 0) if name == "early" else n - 1
+            assert len(msgs) == expected
+            assert frame_bytes(msgs) >= 0
+        dets = boxes_from_output(o1, model, cfg)
+        assert len(dets) == b.batch_size and all(bx.shape[1] == 7 for bx, _ in dets)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_method_every_parameter_gets_a_gradient(name, tiny_data):
+    cfg = method_cfg(name, tiny_data)
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    loss = ClipObjective(model, cfg)(clips(cfg, rsu_ego=True))["total"]
+    assert torch.isfinite(loss)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, missing
+    zero = [n for n, p in model.named_parameters() if float(p.grad.abs().sum()) == 0]
+    assert not zero, zero
+
+
+def test_methods_differ_only_by_their_stages(tiny_data):
+    """Every row has World4V2X's encoder and head (same names and shapes)."""
+    ref = {k: v.shape for k, v in build_model(method_cfg("maxfuse", tiny_data)).state_dict().items()}
+    for name in METHODS:
+        own = {k: v.shape for k, v in build_model(method_cfg(name, tiny_data)).state_dict().items()}
+        for k, shape in ref.items():
+            assert own.get(k) == shape, (name, k)
+
+
+def test_late_fusion_of_one_agent_equals_single(tiny_data):
+    late_cfg = method_cfg("late", tiny_data)
+    single_cfg = load_config("tiny", [f"data.root={tiny_data}", "model.som.enabled=false", "model.tce.enabled=false",
+                                      "model.cdr.enabled=false", "model.mode=single"])
+    torch.manual_seed(0)
+    late = build_model(late_cfg).eval()
+    single = build_model(single_cfg).eval()
+    single.load_state_dict(late.state_dict())
+    b = ego_only(clips(late_cfg)[0])
+    got = boxes_from_output(late(b), late, late_cfg)
+    want = boxes_from_output(single(b), single, single_cfg)
+    for (gb, gs), (wb, ws) in zip(got, want):
+        assert len(gb) == len(wb)
+        torch.testing.assert_close(torch.as_tensor(gb), torch.as_tensor(wb))
+        torch.testing.assert_close(torch.as_tensor(gs), torch.as_tensor(ws))
+
+
+def test_late_fusion_moves_boxes_into_the_ego_frame(tiny_data):
+    """A collaborator's boxes arrive moved by T(j -> ego): 5 m ahead of the ego, rotated 90 deg."""
+    from world4v2x.models.world_model import transform_boxes_torch
+
+    t = torch.eye(4)
+    t[:2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]])
+    t[0, 3] = 5.0
+    box = torch.tensor([[1.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.3]])
+    out = transform_boxes_torch(box, t)
+    torch.testing.assert_close(out, torch.tensor([[5.0, 1.0, -1.0, 4.0, 2.0, 1.5, 0.3 + math.pi / 2]]))
+
+
+def test_early_fusion_merges_the_points_in_the_ego_frame(tiny_data):
+    from world4v2x.data.batch import prepare_frame
+    from world4v2x.geometry import pairwise_transforms
+
+    cfg = method_cfg("early", tiny_data)
+    base = CoopDataset(cfg.data, cfg.wild, "train")
+    scn = base.scenarios[0]
+    s = base.sample(scn, 0, scn.cavs[0])
+    assert len(s.agents) > 1
+    fin = prepare_frame(s, cfg)
+    assert len(fin.pillars) == 1 and fin.points_sent == sum(len(a.points) for a in s.agents[1:])
+    # the collaborator's points, moved by T(j -> ego), are in the merged cloud's pillars
+    import numpy as np
+
+    t = pairwise_transforms(np.stack([a.pose for a in s.agents]))[1, 0]
+    q = s.agents[1].points[:, :3] @ t[:3, :3].T + t[:3, 3]
+    r = cfg.data.lidar_range
+    inside = q[(q[:, 0] > r[0] + 1) & (q[:, 0] < r[3] - 1) & (q[:, 1] > r[1] + 1) & (q[:, 1] < r[4] - 1)
+               & (q[:, 2] > r[2]) & (q[:, 2] < r[5])]
+    assert len(inside) > 0
+    feats, _, counts = fin.pillars[0]
+    pts = np.concatenate([f[:c, :3] for f, c in zip(feats, counts)])
+    found = sum(bool(np.abs(pts - p).sum(1).min() < 1e-3) for p in inside[:20])
+    assert found >= 15  # pillars cap points (max_points_per_pillar), so a few may be dropped
+    # with the ego alone the merged frame is the ego's own frame
+    solo = dataclasses.replace(s, agents=s.agents[:1])
+    single = prepare_frame(solo, load_config("tiny", [f"data.root={tiny_data}"]))
+    np.testing.assert_array_equal(prepare_frame(solo, cfg).pillars[0][1], single.pillars[0][1])
+
+
+def _fake_ctx(logits, batch=None):
+    return CommContext(confidence=lambda x: logits, batch=batch)
+
+
+def test_where2comm_sends_no_cell_below_the_threshold():
+    torch.manual_seed(0)
+    n, c, h, w = 3, 4, 8, 10
+    x = torch.randn(n, c, h, w)
+    logits = torch.randn(n, 1, h, w) * 3
+    comm = Where2commComm(channels=c, som=False, threshold=0.5, smooth_sigma=0.0).eval()
+    is_ego = torch.tensor([True, False, False])
+    res = comm(x, torch.ones(n, 1, h, w), is_ego, _fake_ctx(logits))
+    conf = torch.sigmoid(logits)
+    for i in (1, 2):
+        sent = conf[i, 0] > 0.5
+        assert torch.equal(res.x[i][:, ~sent], torch.zeros_like(res.x[i][:, ~sent]))
+        assert torch.equal(res.x[i][:, sent], x[i][:, sent])
+        assert message_nbytes(res.messages[i]) == int(sent.sum()) * c * 4 + math.ceil(h * w / 8)
+    assert torch.equal(res.x[0], x[0]) and res.messages[0] is None
+    # a higher threshold never sends more
+    hi = Where2commComm(channels=c, som=False, threshold=0.9, smooth_sigma=0.0).eval()(x, torch.ones(n, 1, h, w), is_ego,
+                                                                                          _fake_ctx(logits))
+    assert all(message_nbytes(a) <= message_nbytes(b) for a, b in zip(hi.messages[1:], res.messages[1:]))
+
+
+def test_dense_threshold_sends_only_observable_cells():
+    n, c, h, w = 2, 3, 4, 5
+    x = torch.ones(n, c, h, w)
+    m = torch.zeros(n, 1, h, w)
+    m[1, 0, :2] = 0.9
+    res = DenseComm(channels=c, som=True, threshold=0.5)(x, m, torch.tensor([True, False]), _fake_ctx(None))
+    assert int((res.x[1].abs().sum(0) > 0).sum()) == 2 * w
+    assert message_nbytes(res.messages[1]) == 2 * w * (c + 1) * 4 + math.ceil(h * w / 8)
+    dense = DenseComm(channels=c, som=True)(x, m, torch.tensor([True, False]), _fake_ctx(None))
+    assert message_nbytes(dense.messages[1]) == (c + 1) * h * w * 4
+
+
+def test_ermvp_sends_sampled_cells_as_cluster_means():
+    torch.manual_seed(0)
+    n, c, h, w = 2, 6, 10, 10
+    comm = ERMVPComm(channels=c, som=False, sample_ratio=0.2, cluster_ratio=0.25, cluster_k=3).eval()
+    x = torch.randn(n, c, h, w)
+    res = comm(x, torch.ones(n, 1, h, w), torch.tensor([True, False]), _fake_ctx(None))
+    sent = res.x[1].flatten(1).t()
+    nonzero = sent[sent.abs().sum(1) > 0]
+    assert len(nonzero) <= 20  # 20 % of 100 cells
+    assert len(torch.unique(nonzero, dim=0)) <= 5  # ceil(0.25 * 20) cluster means
+    assert res.messages[1].values == 5 * c and torch.equal(res.x[0], x[0])
+    # the clustering itself: two well separated blobs give two clusters
+    pts = torch.cat([torch.randn(10, 2) * 0.1, torch.randn(10, 2) * 0.1 + 5])
+    assign = dpc_knn(pts, 2, 3)
+    assert len(set(assign[:10].tolist())) == 1 and len(set(assign[10:].tolist())) == 1 and assign[0] != assign[10]
+
+
+def test_cost_sends_a_static_scene_once():
+    torch.manual_seed(0)
+    c, h, w = 4, 6, 6
+    comm = CoSTComm(channels=c, som=False, change_threshold=0.2).eval()
+    x = torch.zeros(2, c, h, w)
+    x[1, :, 2, 3] = 1.0  # the collaborator sees one object
+    batch = type("B", (), {"record_len": torch.tensor([2]), "agent_ids": [[7, 9]], "batch_size": 1})()
+    ctx = CommContext(confidence=None, batch=batch, valid=torch.ones(2, 1, h, w, dtype=torch.bool), memory=None)
+    is_ego = torch.tensor([True, False])
+    first = comm(x, torch.ones(2, 1, h, w), is_ego, ctx)
+    assert message_nbytes(first.messages[1]) == 1 * c * 4 + math.ceil(h * w / 8)
+    ctx.memory = first.memory
+    second = comm(x, torch.ones(2, 1, h, w), is_ego, ctx)
+    assert message_nbytes(second.messages[1]) == math.ceil(h * w / 8)  # nothing changed: only the empty bitmap
+    torch.testing.assert_close(second.x, first.x)  # the ego reuses what it has
+    moved = x.clone()
+    moved[1, :, 2, 3], moved[1, :, 2, 4] = 0.0, 1.0
+    third = comm(moved, torch.ones(2, 1, h, w), is_ego, dataclasses.replace(ctx, memory=second.memory))
+    assert message_nbytes(third.messages[1]) == 2 * c * 4 + math.ceil(h * w / 8)  # the object moved: 2 cells
+
+
+def test_v2xvit_delay_encoding_changes_the_output_when_only_the_delay_changes():
+    torch.manual_seed(0)
+    args = load_config("demo_v2xvit").model.fusion_args
+    fusion = build_fusion("v2xvit", 16, args).eval()
+    x = torch.randn(3, 16, 8, 16)
+    valid = torch.ones(3, 1, 8, 16, dtype=torch.bool)
+    rl = torch.tensor([3])
+
+    def run(delay, rsu=(0, 0, 0)):
+        ctx = FusionContext(torch.tensor(delay), torch.tensor(rsu, dtype=torch.bool), torch.zeros(3))
+        return fusion(x, valid, rl, ctx=ctx)
+
+    base = run([0, 0, 0])
+    assert not torch.allclose(base, run([0, 2, 2]))
+    assert not torch.allclose(base, run([0, 0, 0], rsu=(0, 1, 0)))  # the node type matters too
+    torch.testing.assert_close(base, run([0, 0, 0]))
+
+
+def test_select2col_not_asked_collaborators_send_only_their_mask(tiny_data):
+    cfg = method_cfg("select2col", tiny_data, ["model.comm.min_weight=2.0"])
+    model = build_model(cfg).eval()
+    b = clips(cfg)[0]
+    out = model(b)
+    h, w = cfg.bev_shape
+    for msgs in out.messages:
+        assert all(m.kind == "mask" and message_nbytes(m) == math.ceil(h * w / 8) for m in msgs)
+    alone = model(ego_only(b))
+    torch.testing.assert_close(out.maps["heatmap"], alone.maps["heatmap"])  # nobody asked: the ego alone
+
+
+def test_models_do_not_import_data_or_eval():
+    root = Path(__file__).resolve().parents[1] / "src" / "world4v2x" / "models"
+    for f in root.rglob("*.py"):
+        text = f.read_text()
+        for bad in ("from ..data", "from ...data", "from ..eval", "from ...eval", "world4v2x.data", "world4v2x.eval"):
+            assert bad not in text, (f, bad)
+
+
+def test_batch_contract_lives_outside_data_and_models():
+    from world4v2x.data import CoopBatch as FromData
+
+    assert FromData is CoopBatch
