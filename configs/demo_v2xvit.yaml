@@ -1,8 +1,8 @@
 # V2X-ViT: heterogeneous multi-agent attention + multi-scale window attention, delay-aware
-# positional encoding and agent prior (models/baselines/v2xvit.py); 2 layers at demo size (with
-# one, the non-ego queries of the only layer would never reach the output).
+# positional encoding and agent prior (models/baselines/v2xvit.py); 1 layer at demo size (the
+# release: 3), windows 4/8/16 cells = 6.4/12.8/25.6 m as in the release (1.6 m cells there too).
 base: demo_maxfuse.yaml
 name: v2xvit-demo
 model:
   fusion: v2xvit
-  fusion_args: {depth: 2, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4, 8, 16]}
+  fusion_args: {depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4, 8, 16]}

@@ -283,3 +283,15 @@ def test_batch_contract_lives_outside_data_and_models():
     from world4v2x.data import CoopBatch as FromData
 
     assert FromData is CoopBatch
+
+
+def test_v2xvit_ego_only_queries_equal_the_ego_row_of_all_queries():
+    from world4v2x.models.baselines.v2xvit import HeteroAgentAttention
+
+    torch.manual_seed(0)
+    att = HeteroAgentAttention(16, 4, 8, 0.0).eval()
+    x = torch.randn(30, 3, 16)
+    types = torch.tensor([False, True, False])
+    valid = torch.ones(30, 3, dtype=torch.bool)
+    valid[:5, 2] = False
+    torch.testing.assert_close(att(x, types, valid, 1), att(x, types, valid)[:, :1])

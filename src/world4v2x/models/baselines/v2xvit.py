@@ -15,7 +15,8 @@ from the delayed to the current ego pose):
    by split attention) + FFN, each pre-norm and residual;
 4. the ego's slice is the fused map.
 Sizes come from ``model.fusion_args`` (the release: 3 layers, 8 heads x 32, windows 4/8/16, FFN
-256, dropout 0.3; the demo uses 2 layers, 4 x 16).
+256, dropout 0.3; the demo uses 1 layer, 4 x 16). The last layer computes the ego's
+queries only (the other agents' outputs of that layer would be discarded)..
 """
 
 from __future__ import annotations
@@ -65,25 +66,29 @@ class HeteroAgentAttention(nn.Module):
             out = torch.where(types[None, :, None], layers[1](x), out)
         return out
 
-    def forward(self, x: torch.Tensor, types: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """x (HW, N, C); types (N,) bool RSU; valid (HW, N) bool -> (HW, N, C)."""
+    def forward(self, x: torch.Tensor, types: torch.Tensor, valid: torch.Tensor, queries: int | None = None) -> torch.Tensor:
+        """x (HW, N, C); types (N,) bool RSU; valid (HW, N) bool -> (HW, Q, C) for the first
+        ``queries`` agents (all by default; 1 = the ego only, in the last layer, where nothing
+        else reaches the output)."""
         p, n, _ = x.shape
+        nq = n if queries is None else queries
         y = self.norm(x)
-        split = lambda t: t.view(p, n, self.h, self.dh)  # noqa: E731
-        q, k, v = (split(self._by_type(m, y, types)) for m in (self.q, self.k, self.v))
+        split = lambda t: t.view(p, t.shape[1], self.h, self.dh)  # noqa: E731
+        q = split(self._by_type(self.q, y[:, :nq], types[:nq]))
+        k, v = (split(self._by_type(m, y, types)) for m in (self.k, self.v))
         t = types.long()
-        rel = t[:, None] * 2 + t[None, :]  # (N_i, N_j) relation type
-        # k'_ij = W_att^{r(i,j)} k_j ; m_ij = W_msg^{r(i,j)} v_j
-        ka = torch.einsum("pjhd,rhde->prjhe", k, self.rel_att)  # (HW, 4, N, h, dh)
-        vm = torch.einsum("pjhd,rhde->prjhe", v, self.rel_msg)
-        ri = rel[None, :, :, None, None].expand(p, n, n, self.h, self.dh)
-        ka = torch.gather(ka, 1, ri)  # (HW, N_i, N_j, h, dh)
-        vm = torch.gather(vm, 1, ri)
-        att = torch.einsum("pihd,pijhd->pihj", q, ka) * self.dh**-0.5
+        onehot = F.one_hot(t[:nq, None] * 2 + t[None, :], 4).to(x.dtype)  # (N_i, N_j, 4) relation type
+        # a_ij = softmax_j(q_i W_att^{r(i,j)} k_j^T / sqrt(d)): project the queries once per relation
+        # (q W, 4 small matmuls) instead of every (i, j) pair's keys
+        qr = torch.einsum("pihd,rhde->prihe", q, self.rel_att)  # (HW, 4, N, h, dh)
+        att = torch.einsum("prihe,pjhe->prhij", qr, k)  # (HW, 4, h, N_i, N_j)
+        att = torch.einsum("prhij,ijr->phij", att, onehot) * self.dh**-0.5
         att = att.masked_fill(~valid[:, None, None, :], float("-inf"))
         att = self.drop(torch.nan_to_num(torch.softmax(att, dim=-1), nan=0.0))
-        msg = torch.einsum("pihj,pijhd->pihd", att, vm).reshape(p, n, -1)
-        return x + self._by_type(self.o, msg, types)
+        # out_i = sum_j a_ij W_msg^{r(i,j)} v_j = sum_r (sum_j a_ij [r(i,j) = r] v_j) W_msg^r
+        agg = torch.einsum("phij,ijr,pjhd->prihd", att, onehot, v)
+        msg = torch.einsum("prihd,rhde->pihe", agg, self.rel_msg).reshape(p, nq, -1)
+        return x[:, :nq] + self._by_type(self.o, msg, types[:nq])
 
 
 class PyramidWindowAttention(nn.Module):
@@ -114,8 +119,8 @@ class PyramidWindowAttention(nn.Module):
         q, k, v = self.qkv[i](tok).chunk(3, dim=-1)
         sp = lambda t: t.view(t.shape[0], win * win, self.h, self.dh).transpose(1, 2)  # noqa: E731
         q, k, v = sp(q), sp(k), sp(v)
-        att = (q @ k.transpose(-1, -2)) * self.dh**-0.5 + self.bias[i][getattr(self, f"rel{i}")]
-        o = (torch.softmax(att, dim=-1) @ v).transpose(1, 2).reshape(n, nh, nw, win, win, c)
+        bias = self.bias[i][getattr(self, f"rel{i}")].to(q.dtype)
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=bias).transpose(1, 2).reshape(n, nh, nw, win, win, c)
         o = o.permute(0, 5, 1, 3, 2, 4).reshape(n, c, hp, wp)[:, :, :h, :w]
         return o.permute(0, 2, 3, 1)
 
@@ -163,8 +168,10 @@ class V2XViTFusion(nn.Module):
             idx = (delay * 2).long().clamp(0, self.rte_table.shape[0] - 1)
             t = t + self.rte(self.rte_table[idx].to(t.dtype))[:, None, None, :]
             ok = vs[:, 0].flatten(1).t()  # (HW, N)
-            for hmsa, mswin, ffn in self.layers:
-                t = hmsa(t.flatten(1, 2).transpose(0, 1), rsu, ok).transpose(0, 1).reshape(n, h, w, c)
+            for li, (hmsa, mswin, ffn) in enumerate(self.layers):
+                # the last layer updates the ego only: no other agent's output is used after it
+                nq = 1 if li == len(self.layers) - 1 else n
+                t = hmsa(t.flatten(1, 2).transpose(0, 1), rsu, ok, nq).transpose(0, 1).reshape(nq, h, w, c)
                 t = mswin(t)
                 t = t + ffn(t)
             out.append(t[0].permute(2, 0, 1))
