@@ -4,6 +4,11 @@
     python benchmarks/model_speed.py --preset demo --json bench_out/model_demo.json
     python benchmarks/model_speed.py --preset opv2v --device cuda --json bench_out/model_opv2v_gpu.json
 
+The comparison methods (models/baselines) run from their shipped configs (``demo_<name>`` for
+the demo preset, ``<name>`` at OPV2V scale); early fusion gets one merged cloud (every agent's
+pillars, capped by its ``max_pillars``). ``bytes_sent`` is the median per frame of what the
+non-ego agents transmit (the models' reported messages, counted by ``eval.comm``).
+
 Each variant and precision runs in its own process (so peak RSS is its own), streaming consecutive synthetic
 frames (memory carried) under ``torch.no_grad``: (a) ``opv2v``: the full OPV2V grid 704 x 200 with
 OpenCOOD's reference backbone, 5 agents with about 16k pillars each; (b) ``demo``: the demo preset,
@@ -38,11 +43,15 @@ VARIANTS = {
     "maxfuse": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false"],
     "single": ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false", "model.mode=single"],
 }
+# the comparison methods: a shipped config per preset instead of overrides
+METHODS = ("late", "early", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
+VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 
 
-def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
-    """A cooperative frame with ``pillars`` occupied pillars per agent (random cells and points)."""
+def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device, early: bool = False):
+    """A cooperative frame with ``pillars`` occupied pillars per agent (random cells and points);
+    ``early``: one agent holding the merged cloud (every agent's pillars, capped by max_pillars)."""
     import numpy as np
 
     from world4v2x.data.batch import FrameInput, collate
@@ -52,6 +61,10 @@ def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
     r, v = cfg.data.lidar_range, cfg.data.voxel_size
     t = cfg.data.max_points_per_pillar
     per = []
+    sent = 0
+    if early:
+        sent = (agents - 1) * pillars * t // 2  # the other agents' raw points (half-full pillars on average)
+        pillars, agents = min(agents * pillars, cfg.data.max_pillars), 1
     for _ in range(agents):
         cells = rng.choice(nx * ny, size=min(pillars, nx * ny), replace=False)
         coords = np.stack([cells // nx, cells % nx], axis=1)
@@ -68,7 +81,7 @@ def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device):
     motion = np.eye(4)
     motion[0, 3] = -1.0
     fi = FrameInput(per, poses, motion, np.zeros(agents, np.int64), np.zeros(agents, bool), np.zeros((0, 7), np.float32),
-                    np.zeros(0, np.int64), "bench", frame, 1, frame == 0, frame, list(range(agents)))
+                    np.zeros(0, np.int64), "bench", frame, 1, frame == 0, frame, list(range(agents)), points_sent=sent)
     return collate([fi]).to(device)
 
 
@@ -83,24 +96,31 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     from world4v2x.engine.train import to_memory_format
     from world4v2x.precision import autocast, describe, use_bf16
 
-    cfg = load_config(cfg_name, [*VARIANTS[variant], f"compute.precision={precision}"])
+    from world4v2x.eval import frame_bytes
+
+    var = VARIANTS[variant]
+    if isinstance(var, dict):
+        cfg = load_config(var[preset], [f"compute.precision={precision}"])
+    else:
+        cfg = load_config(cfg_name, [*var, f"compute.precision={precision}"])
     dev = torch.device(device)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
-    frames = [synthetic_batch(cfg, agents, pillars, f, dev) for f in range(reps + 1)]
+    frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
     model.reset()
     model.timer.enabled = True
-    totals = []
+    totals, sent = [], []
     with torch.no_grad():
         for i, b in enumerate(frames):
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            model.step(b)
+            out = model.step(b)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             if i > 0:  # the first frame warms up
                 totals.append(1000.0 * (time.perf_counter() - t0))
-    stages = {k: statistics.median(v[1:]) for k, v in model.timer.times.items()}
+                sent.append(frame_bytes(out.messages[0]))
+    stages = {k: statistics.median(v[1:]) for k, v in model.timer.times.items() if len(v) > 1}
     # ego-side latency: in a deployment every agent runs its own encoder in parallel, so the ego
     # waits for its own encoder plus the rest (communication, fusion, TCE, CDR, head)
     b = frames[-1]
@@ -120,6 +140,7 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out = {"total_ms": statistics.median(totals), "ego_side_ms": ego_ms, "precision": describe(precision, dev),
            "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()),
+           "bytes_sent": statistics.median(sent) if sent else 0,
            "stages_ms": stages, "frames": len(totals), "agents": agents, "pillars_per_agent": pillars,
            "grid": list(cfg.grid_size[:2]), "bev": list(cfg.bev_shape), "cdr_steps": cfg.model.cdr.steps,
            "device": device, "threads": threads}
@@ -157,10 +178,11 @@ def main() -> int:
             res[f"{v} ({prec})"] = json.loads(r.stdout.strip().splitlines()[-1])
     stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=["encoder", "som", "communication", "fusion", "tce", "cdr", "head"].index)
     print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
-    print("| variant | whole scene ms | ego-side ms | peak RSS MB | params | " + " | ".join(stages) + " |")
-    print("|---" * (5 + len(stages)) + "|")
+    print("| variant | whole scene ms | ego-side ms | peak RSS MB | params | MB sent | " + " | ".join(stages) + " |")
+    print("|---" * (6 + len(stages)) + "|")
     for v, r in res.items():
         print(f"| {v} | {r['total_ms']:.0f} | {r['ego_side_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['params'] / 1e6:.2f} M | "
+              f"{r['bytes_sent'] / 2**20:.3f} | "
               + " | ".join(f"{r['stages_ms'].get(s, 0):.0f}" for s in stages) + " |")
     write_json(a.json, res)
     return 0

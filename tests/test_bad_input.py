@@ -31,6 +31,10 @@ from world4v2x.models import build_model
     ("post.nms_iou=.nan", "post.nms_iou"),
     ("model.cdr.denoise_loss_weight=-1", "model.cdr.denoise_loss_weight"),
     ("model.cdr.unet_levels=0", "model.cdr.unet_levels"),
+    ("model.comm.threshold=1.5", "model.comm.threshold"),
+    ("model.comm.sample_ratio=0", "model.comm.sample_ratio"),
+    ("model.fusion_args.windows=[0]", "model.fusion_args.windows[0]"),
+    ("model.fusion_args.dropout=.nan", "model.fusion_args.dropout"),
 ])
 def test_config_numbers_are_range_checked(override, key):
     with pytest.raises(ConfigError) as err:
@@ -154,3 +158,25 @@ def test_detect_arrays_runs_on_good_input(detector):
     assert boxes.shape[1] == 7 and len(scores) == len(boxes) and np.isfinite(boxes).all()
 
 
+
+
+def test_unknown_method_names_are_clear_errors(capsys):
+    from world4v2x.config import ConfigError as CE
+
+    with pytest.raises(CE) as err:
+        load_config("demo", ["model.comm.method=nope"])
+    assert "model.comm.method" in str(err.value)
+    with pytest.raises(KeyError) as err2:
+        build_model(load_config("demo", ["model.fusion=nope"]))
+    assert "model.fusion 'nope'" in str(err2.value) and "v2xvit" in str(err2.value)
+    assert main(["-q", "demo", "--rows", "world4v2x", "nope"]) == 2
+    assert "demo --rows: unknown row(s) nope" in capsys.readouterr().err
+
+
+def test_bandwidth_refuses_models_without_a_bandwidth_setting(tiny_data, tmp_path, capsys):
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.som.enabled=false", "model.tce.enabled=false",
+                               "model.cdr.enabled=false"])
+    ck = tmp_path / "maxfuse.pt"
+    save_checkpoint(ck, model=build_model(cfg), cfg=cfg)
+    assert main(["-q", "bandwidth", str(ck), "--data", str(tiny_data), "--out", str(tmp_path / "bw")]) == 2
+    assert "has a bandwidth setting" in capsys.readouterr().err and not (tmp_path / "bw").exists()

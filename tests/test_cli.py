@@ -22,7 +22,7 @@ def test_simulate_prepare_show_frame(tmp_path, capsys):
     assert main(["-q", "simulate", "--out", str(root), "--preset", "tiny", "--scenarios", "1", "--frames", "3", "--seed", "4"]) == 0
     assert len(list((root / "train").iterdir())) == 1 and len(list((root / "test").iterdir())) == 1
     assert main(["-q", "prepare", str(root)]) == 0
-    assert len(list(root.rglob("*.npy"))) == len(list(root.rglob("*.pcd")))
+    assert len(list(root.rglob("*.npz"))) == len(list(root.rglob("*.pcd")))
     png = tmp_path / "f.png"
     assert main(["show-frame", str(root), "--split", "test", "--frame", "1", "--config", "tiny", "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"

@@ -101,20 +101,54 @@ def test_cache_is_used_and_identical(handmade):
     ds = _ds(handmade)
     a = ds.sample(ds.scenarios[0], 2, 10)
     assert prepare_cache(handmade, progress=False) == 24
-    npy = next(handmade.rglob("*.npy"))
+    npy = next(handmade.rglob("*.npz"))
     assert npy.with_suffix(".pcd").is_file() and npy.with_suffix(".json").is_file()
     b = _ds(handmade).sample(ds.scenarios[0], 2, 10)
     for x, y in zip(a.agents, b.agents):
         np.testing.assert_array_equal(x.points, y.points)
         np.testing.assert_array_equal(x.pose, y.pose)
     np.testing.assert_allclose(a.gt_boxes, b.gt_boxes)
-    # the cache is really read: corrupt a cached cloud and the loader reports that file
-    np.save(npy, np.zeros((3, 3)))
-    os.utime(npy, (npy.stat().st_mtime + 10,) * 2)
+    # the cache is really read: a cache that claims to match its source but holds a broken
+    # array is reported by name
+    from world4v2x.data.dataset import source_fingerprint
+
+    fp = source_fingerprint(npy.with_suffix(".pcd"))
+    good = npy.read_bytes()
+    np.savez(npy, points=np.zeros((3, 3)), source_blake2b=np.array(fp["blake2b"]), source_size=np.array(fp["size"]))
     scn = ds.scenarios[0]
     agent, stem = int(npy.parent.name), npy.stem
     with pytest.raises(DatasetError, match=str(npy.name)):
         _ds(handmade).sample(scn, scn.stems.index(stem), agent if agent > 0 else 10)
+    npy.write_bytes(good)
+
+
+def test_cache_is_trusted_by_content_not_by_modification_time(handmade):
+    """A source replaced by other content with its old modification time (cp -p, rsync -t, tar)
+    is read from the source, not from the stale cache; prepare then refreshes the cache."""
+    from world4v2x.io import write_pcd
+
+    prepare_cache(handmade, progress=False)
+    ds = _ds(handmade)
+    scn = ds.scenarios[0]
+    pcd = scn.frame_path(10, 2, ".pcd")
+    yml = scn.frame_path(10, 2, ".yaml")
+    before = ds.sample(scn, 2, 10)
+    st_p, st_y = pcd.stat(), yml.stat()
+    new_pts = np.array([[5.0, 1.0, -1.0, 0.5], [6.0, 1.5, -1.2, 0.25]], np.float32)
+    write_pcd(pcd, new_pts)
+    import yaml
+
+    meta = yaml.safe_load(yml.read_text())
+    meta["lidar_pose"][0] = 1.5
+    yml.write_text(yaml.safe_dump(meta))
+    for f, st in ((pcd, st_p), (yml, st_y)):
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns - 10**9))  # older than the cache
+    after = _ds(handmade).sample(scn, 2, 10)
+    np.testing.assert_allclose(after.agents[0].points[:, :3], new_pts[:, :3], atol=1e-5)
+    assert after.agents[0].true_pose[0] == 1.5 != before.agents[0].true_pose[0]
+    assert prepare_cache(handmade, progress=False) == 24
+    again = _ds(handmade).sample(scn, 2, 10)
+    np.testing.assert_array_equal(again.agents[0].points, after.agents[0].points)
 
 
 def test_broken_layouts_name_the_file(handmade):

@@ -140,7 +140,8 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
               TrainStep("single", "tiny", off + ("model.mode=single", "model.som.enabled=false"))]
     report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, rows=rows, recipe=recipe, train_models=True,
                       overrides=["train.max_steps=2", "train.eval_every=0"], sweep_frames=6,
-                      sweep_levels={"delay": (0.0, 200.0), "loss": (0.0, 0.5), "noise": (0.0, 0.2)})
+                      sweep_levels={"delay": (0.0, 200.0), "loss": (0.0, 0.5), "noise": (0.0, 0.2)},
+                      bandwidth_levels={"dense": (0.0, 0.9)})
     text = report.read_text()
     assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
     assert "global sort" in text and "local sort" in text and "Not available" in text and "no_tce" in text
@@ -152,6 +153,10 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     assert set(res["sweeps"]) == {"delay", "loss", "noise"} and set(res["sweeps"]["delay"]) == {"world4v2x", "framewise", "single"}
     assert set(res["visibility_async"]["single"]["recall_by_visibility"]) == {"visible", "occluded_recent", "unseen", "cav"}
     assert "What a world model is for" in text and "Robustness sweeps" in text
+    # AP against bandwidth: World4V2X sending only cells with M > 0.9 sends less than the dense map
+    bw = res["bandwidth"]["world4v2x"]["points"]
+    assert [p["level"] for p in bw] == [0.0, 0.9] and bw[1]["mb_per_frame"] < bw[0]["mb_per_frame"]
+    assert set(res["bandwidth"]) == {"world4v2x"} and "AP against communication volume" in text
     for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png", "sweep_delay.png", "sweep_loss.png"):
         assert (tmp_path / "demo" / fig).stat().st_size > 5000
     # the fine-tuned rows really started from the pre-trained Model 3
@@ -163,6 +168,7 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     ship.mkdir()
     for n in ("world4v2x", "single"):
         (ship / f"{n}.pt").write_bytes((tmp_path / "demo" / n / "latest.pt").read_bytes())
-    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_levels={})
+    report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_levels={},
+                      bandwidth_levels={"dense": (0.0,)})
     text = report.read_text()
     assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]

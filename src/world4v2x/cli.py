@@ -33,7 +33,7 @@ def _cmd_prepare(a) -> int:
     from .data import prepare_cache
 
     n = prepare_cache(a.dataset, progress=not a.quiet)
-    print(f"cached {n} agent-frames under {a.dataset} (.npy points, .json metadata)")
+    print(f"cached {n} agent-frames under {a.dataset} (.npz points, .json metadata, each with its source's size and content hash)")
     return 0
 
 
@@ -141,11 +141,26 @@ def _cmd_sweep(a) -> int:
     return 0
 
 
+def _cmd_bandwidth(a) -> int:
+    from .engine.bandwidth import run_bandwidth_cli
+
+    run_bandwidth_cli(a.checkpoints, a.data, a.split, a.out, progress=not a.quiet, max_frames=a.max_frames)
+    return 0
+
+
 def _cmd_demo(a) -> int:
     from .engine.demo import run_demo
 
+    from .engine.demo import ALL_ROWS
+
+    rows = None
+    if a.rows:
+        bad = [r for r in a.rows if r not in ALL_ROWS]
+        if bad:
+            raise ValueError(f"demo --rows: unknown row(s) {', '.join(bad)} (known: {', '.join(ALL_ROWS)})")
+        rows = {r: ALL_ROWS[r] for r in a.rows}
     run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers, seed=a.seed,
-             sweep_frames=a.sweep_frames)
+             sweep_frames=a.sweep_frames, rows=rows)
     return 0
 
 
@@ -172,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="write into a folder that is not empty")
     s.set_defaults(fn=_cmd_simulate)
 
-    s = sub.add_parser("prepare", help="one-time binary cache (.npy points, .json yaml) used automatically")
+    s = sub.add_parser("prepare", help="one-time binary cache (.npz points, .json yaml) used while it matches its source's content")
     s.add_argument("dataset", help="dataset root")
     s.set_defaults(fn=_cmd_prepare)
 
@@ -229,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, help="also write the comparison here")
     s.set_defaults(fn=_cmd_compare)
 
+    s = sub.add_parser("bandwidth", help="AP@0.7 against MB per frame at each level of the models' bandwidth setting (async)")
+    s.add_argument("checkpoints", nargs="+", help="checkpoints or run folders (World4V2X, Where2comm, ERMVP, Confidence-V2X)")
+    s.add_argument("--data", default="data/demo")
+    s.add_argument("--split", default="test")
+    s.add_argument("--out", default=None, help="folder for bandwidth.{json,md,png} (default runs/bandwidth)")
+    s.add_argument("--max-frames", type=int, default=0, help="first N frames of the split (0: all)")
+    s.set_defaults(fn=_cmd_bandwidth)
+
     s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--data", default="data/demo")
@@ -238,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=2, help="simulator processes")
     s.add_argument("--seed", type=int, default=0, help="simulator seed when the data folder has to be written")
     s.add_argument("--sweep-frames", type=int, default=160, help="test frames of the delay / loss / noise sweeps (0: all)")
+    s.add_argument("--rows", nargs="+", default=None,
+                   help="report only these rows (default: every shipped row; with --train: the Table 2 rows)")
     s.set_defaults(fn=_cmd_demo)
     return p
 

@@ -11,6 +11,7 @@ originals; they are used when present and not older than their source.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -138,11 +139,14 @@ def index_split(root, split: str) -> list[Scenario]:
 _REQUIRED = ("lidar_pose", "vehicles")
 
 
-def _fresh(cache: Path, src: Path) -> bool:
-    try:
-        return cache.stat().st_mtime >= src.stat().st_mtime
-    except FileNotFoundError:
-        return False
+def source_fingerprint(path: Path, data: bytes | None = None) -> dict:
+    """Size and BLAKE2b content hash of a source file: what a cache must match to be trusted."""
+    if data is None:
+        try:
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot read: {exc}") from exc
+    return {"size": len(data), "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
 
 
 def _check_meta(meta, path: Path) -> dict:
@@ -177,33 +181,59 @@ def _speed(meta: dict, scn, agent: int, t: int) -> float:
     return float(v)
 
 
+CACHE_KEY = "_world4v2x_source"  # the source fingerprint inside a JSON metadata cache
+
+
 def load_meta(path: Path, use_cache: bool = True) -> dict:
-    """Frame yaml (or its JSON cache) -> dict with ``lidar_pose`` and ``vehicles`` (int keys)."""
-    cache = path.with_suffix(".json")
-    if use_cache and _fresh(cache, path):
-        with open(cache) as fh:
-            return _check_meta(json.load(fh), cache)
+    """Frame yaml (or its JSON cache) -> dict with ``lidar_pose`` and ``vehicles`` (int keys).
+
+    The cache is used only when the yaml's size and content hash equal those recorded in it at
+    ``prepare`` time (a stale or foreign cache is ignored, whatever its modification time)."""
     try:
-        with open(path) as fh:
-            meta = yaml.load(fh, Loader=_Loader)
+        raw = path.read_bytes()
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read: {exc}") from exc
+    cache = path.with_suffix(".json")
+    if use_cache and cache.is_file():
+        try:
+            with open(cache) as fh:
+                cached = json.load(fh)
+        except (OSError, ValueError):
+            cached = None  # unreadable cache: the source decides
+        if isinstance(cached, dict) and cached.pop(CACHE_KEY, None) == source_fingerprint(path, raw):
+            return _check_meta(cached, cache)
+    try:
+        meta = yaml.load(raw, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise DatasetError(f"{path}: not valid YAML: {exc}") from exc
     return _check_meta(meta, path)
 
 
+def _cached_points(cache: Path, fingerprint: dict) -> np.ndarray | None:
+    """The points of a ``.npz`` cache whose recorded source fingerprint equals ``fingerprint``;
+    None when there is no such cache or it belongs to another version of the source."""
+    if not cache.is_file():
+        return None
+    try:
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["source_blake2b"]) != fingerprint["blake2b"] or int(z["source_size"]) != fingerprint["size"]:
+                return None
+            pts = z["points"]
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise DatasetError(f"{cache}: broken cache file ({exc}); delete it or re-run prepare") from exc
+    if pts.ndim != 2 or pts.shape[1] != 4 or pts.dtype != np.float32:
+        raise DatasetError(f"{cache}: cache holds {pts.dtype}{pts.shape}, expected float32 (N, 4)")
+    return pts
+
+
 def load_points(path: Path, use_cache: bool = True) -> np.ndarray:
-    """Point cloud (or its .npy cache) -> (N, 4) float32 in the agent's LiDAR frame."""
-    cache = path.with_suffix(".npy")
-    if use_cache and _fresh(cache, path):
-        try:
-            pts = np.load(cache)
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{cache}: broken cache file ({exc}); delete it or re-run prepare") from exc
-        if pts.ndim != 2 or pts.shape[1] != 4 or pts.dtype != np.float32:
-            raise DatasetError(f"{cache}: cache holds {pts.dtype}{pts.shape}, expected float32 (N, 4)")
-        return pts
+    """Point cloud (or its .npz cache) -> (N, 4) float32 in the agent's LiDAR frame.
+
+    The cache is used only when the source's size and content hash equal those recorded in it."""
+    if use_cache:
+        pts = _cached_points(path.with_suffix(".npz"), source_fingerprint(path))
+        if pts is not None:
+            return pts
     try:
         return read_pcd(path)
     except PCDError as exc:
@@ -226,25 +256,42 @@ def prepare_cache(root, splits=SPLITS, progress: bool = True) -> int:
         raise DatasetError(f"{root}: no split folders with frames found")
     n = 0
     for pcd, yml in tqdm(jobs, desc="prepare", disable=not progress):
-        try:
-            pts = read_pcd(pcd)
-        except PCDError as exc:
-            raise DatasetError(str(exc)) from exc
+        fp = source_fingerprint(pcd)
+        if _cached_points(pcd.with_suffix(".npz"), fp) is None:
+            try:
+                pts = read_pcd(pcd)
+            except PCDError as exc:
+                raise DatasetError(str(exc)) from exc
+            # temporary name then rename: an interrupted prepare never leaves a broken cache file
+            tmp = pcd.with_name(pcd.stem + ".tmp.npz")
+            _write(lambda: np.savez(tmp, points=pts, source_blake2b=np.array(fp["blake2b"]),
+                                    source_size=np.array(fp["size"], np.int64)), tmp, pcd.with_suffix(".npz"))
+        legacy = pcd.with_suffix(".npy")  # the cache format before fingerprints: never trusted again
+        if legacy.is_file():
+            legacy.unlink()
         meta = load_meta(yml, use_cache=False)
         meta["vehicles"] = {str(k): v for k, v in meta["vehicles"].items()}
-        try:
-            # temporary names then rename: an interrupted prepare never leaves a broken cache file
-            tmp = pcd.with_name(pcd.stem + ".tmp.npy")
-            np.save(tmp, pts)
-            os.replace(tmp, pcd.with_suffix(".npy"))
-            tmpj = yml.with_name(yml.stem + ".tmp.json")
+        meta[CACHE_KEY] = source_fingerprint(yml)
+        tmpj = yml.with_name(yml.stem + ".tmp.json")
+
+        def dump(meta=meta, tmpj=tmpj):
             with open(tmpj, "w") as fh:
                 json.dump(meta, fh)
-            os.replace(tmpj, yml.with_suffix(".json"))
-        except OSError as exc:
-            raise DatasetError(f"{pcd.parent}: cannot write the cache beside the data ({exc})") from exc
+
+        _write(dump, tmpj, yml.with_suffix(".json"))
         n += 1
     return n
+
+
+def _write(fn, tmp: Path, final: Path) -> None:
+    """Writes through ``tmp`` and renames; on failure the temporary file is removed and the
+    previous ``final`` (if any) is left as it was."""
+    try:
+        fn()
+        os.replace(tmp, final)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise DatasetError(f"{final.parent}: cannot write the cache beside the data ({exc})") from exc
 
 
 # ----------------------------------------------------------------------------------------------

@@ -27,7 +27,10 @@ REPO = Path(__file__).resolve().parents[3]
 # stages ...) changes what the weights mean and is refused.
 EVAL_OVERRIDABLE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
                     "data.use_cache", "data.gt", "data.recent_frames", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
-                    "train.num_workers")
+                    "train.num_workers",
+                    # bandwidth settings: what is sent, not what the weights mean (engine/bandwidth.py)
+                    "model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
+                    "model.comm.change_threshold", "model.comm.min_weight")
 
 
 def _flat_keys(d: dict, prefix: str = "") -> list[str]:
@@ -167,6 +170,21 @@ DEMO_ROWS = {
     "maxfuse": ("demo_maxfuse", "max fusion, no SOM (F-Cooper-style)"),
     "single": ("demo_single", "single agent (no communication)"),
 }
+# The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
+# trained with the same recipe (checkpoints/demo/README.md). CoST and Confidence-V2X are rebuilt
+# from their published descriptions, without their code.
+COMPARISON_ROWS = {
+    "late": ("demo_late", "late fusion (boxes, one NMS in the ego frame)"),
+    "early": ("demo_early", "early fusion (raw points merged)"),
+    "attfuse": ("demo_attfuse", "AttFuse (per-cell attention)"),
+    "v2xvit": ("demo_v2xvit", "V2X-ViT"),
+    "where2comm": ("demo_where2comm", "Where2comm (confidence-selected cells)"),
+    "select2col": ("demo_select2col", "Select2Col"),
+    "ermvp": ("demo_ermvp", "ERMVP (sampled + clustered cells)"),
+    "cost": ("demo_cost", "CoST, rebuilt from the published description"),
+    "confidence_v2x": ("demo_confidence_v2x", "Confidence-V2X, rebuilt from a one-line description"),
+}
+ALL_ROWS = {**DEMO_ROWS, **COMPARISON_ROWS}
 
 
 @dataclasses.dataclass
@@ -223,11 +241,12 @@ def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=(
 
 
 SWEEP_ROWS = ("world4v2x", "framewise", "single")
+BANDWIDTH_ROWS = ("world4v2x", "where2comm", "ermvp", "confidence_v2x")
 
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
              recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160,
-             sweep_levels: dict | None = None) -> Path:
+             sweep_levels: dict | None = None, bandwidth_levels: dict | None = None) -> Path:
     """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
     ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
     bootstrap over the test scenarios, write report.md with the figures.
@@ -238,7 +257,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     t0 = time.time()
     out, data = Path(out), Path(data)
     out.mkdir(parents=True, exist_ok=True)
-    rows = rows or DEMO_ROWS
+    rows = rows or (DEMO_ROWS if train_models else ALL_ROWS)
     _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",), seed)
     timings = {"simulate_and_cache_s": time.time() - t0}
     ckpts, missing = {}, []
@@ -300,6 +319,12 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         sweeps[kind] = sweep(models_sw, data, kind, "test", levels=levels, progress=progress, max_frames=sweep_frames)
         plot_sweep(sweeps[kind], kind, out / f"sweep_{kind}.png")
     curves = {n: [(p["level"], p["ap"]["0.7"]["global"]) for p in pts] for n, pts in sweeps.get("noise", {}).items()}
+    from .bandwidth import bandwidth_curve, plot_bandwidth
+
+    bandwidth = bandwidth_curve({n: ck for n, ck in ckpts.items() if n in BANDWIDTH_ROWS}, data, "test",
+                                max_frames=sweep_frames, progress=progress, levels=bandwidth_levels)
+    if bandwidth:
+        plot_bandwidth(bandwidth, out / "bandwidth.png")
     timings["visibility_and_sweeps_s"] = time.time() - t
     comparisons = _compare_rows(results)
     timings["total_s"] = time.time() - t0
@@ -315,13 +340,13 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
     vis_slim = {n: {k: r[k] for k in ("recall_by_visibility", "ap_by_distance", "num_gt", "ap")} for n, r in visibility.items()}
     write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "pose_noise_ap07_global": curves,
-                "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames,
+                "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames, "bandwidth": bandwidth,
                 "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
                out / "results.json")
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
     report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
-                     sweep_frames)
+                     sweep_frames, bandwidth)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
@@ -340,7 +365,8 @@ def _compare_rows(results: dict) -> dict:
 
 
 def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
-            sweep_frames=0) -> str:
+            sweep_frames=0, bandwidth=None) -> str:
+    from .bandwidth import bandwidth_table
     from .sweep import sweep_table
 
     any_res = next(iter(next(iter(results.values())).values()))
@@ -355,9 +381,13 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
              "paper's V2XSet figures.", ""]
     if missing:
         lines += [f"Not available (no {'training step' if trained else 'shipped checkpoint'}): {', '.join(missing)}.", ""]
-    lines += ["## AP (paper Table 1 shape)", "", method_table(results, "global"), method_table(results, "local")]
+    labels = {n: rows.get(n, ("", n))[1] for n in results}
+    lines += ["## AP (paper Table 1 shape)", "",
+              "Every row: the same PointPillars encoder and CenterPoint head, the same recipe, the same protocol; "
+              "MB/frame and flip rate in the async setting.", "",
+              method_table(results, "global", labels), method_table(results, "local", labels)]
     if comparisons:
-        lines += ["## Ablations (paper Table 2 rows): World4V2X minus each row, AP % (global sort)", "",
+        lines += ["## Every row against World4V2X (Table 2 ablations first): World4V2X minus the row, AP % (global sort)", "",
                   "95 % paired bootstrap interval over the test scenarios (2,000 replicates); a positive "
                   "difference means World4V2X is ahead.", "",
                   "| Row | what | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|---|"]
@@ -403,6 +433,11 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
         lines += ["", f"## Robustness sweeps (async setting, one quantity changed; first {sweep_frames} test frames)", ""]
         for kind, res in sweeps.items():
             lines += [sweep_table(res, kind), f"![sweep {kind}](sweep_{kind}.png)", ""]
+    if bandwidth:
+        lines += ["", f"## AP against communication volume (async; first {sweep_frames} test frames)", "",
+                  "Each method at several levels of its own bandwidth setting (an evaluation override: the weights "
+                  "are the same). World4V2X sends only the cells whose observability M exceeds the threshold.", "",
+                  bandwidth_table(bandwidth), "![bandwidth](bandwidth.png)", ""]
     lines += ["", "## Figures", "",
               "- `fig5_detections.png`: consecutive async frames of the first test scenario, ego frame in metres; "
               "true positives (IoU >= 0.5) green, false positives red, missed GT dashed blue; ego, CAVs and RSUs marked",

@@ -12,21 +12,29 @@ def ap_table(results: dict, title: str = "") -> str:
     return head + "\n".join(rows) + "\n"
 
 
-def method_table(rows: dict, order: str = "global") -> str:
-    """Paper Table 1 shape: rows = methods, columns = sync/async AP@0.5 and AP@0.7.
+def method_table(rows: dict, order: str = "global", labels: dict | None = None) -> str:
+    """Paper Table 1 shape: rows = methods, columns = sync/async AP@0.5 and AP@0.7, then the
+    async MB per frame and flip rate when the results hold them.
 
-    ``rows``: method -> {"sync": evaluate-output, "async": evaluate-output}.
+    ``rows``: method -> {"sync": evaluate-output, "async": evaluate-output}; ``labels``: method ->
+    what the row is (a column when given).
     """
     label = {"global": "global sort: all detections of the split ranked by score (the standard)",
              "local": "local sort: per-frame lists in frame order (OpenCOOD default, OPV2V paper)"}[order]
-    out = [f"AP in %, {label}", "", "| Method | Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |",
-           "|---|---|---|---|---|"]
+    extra = any("communication" in (r.get("async") or {}) for r in rows.values())
+    head = "| Method |" + (" what |" if labels else "") + " Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |"
+    head += " MB/frame | flip rate |" if extra else ""
+    out = [f"AP in %, {label}", "", head, "|---|" + ("---|" if labels else "") + "---|" * (6 if extra else 4)]
     for name, r in rows.items():
-        cells = []
+        cells = [labels.get(name, "")] if labels else []
         for setting in ("sync", "async"):
             for thr in ("0.5", "0.7"):
                 v = r.get(setting)
                 cells.append(f"{100 * v['ap'][thr][order]:.2f}" if v else "-")
+        if extra:
+            a = r.get("async") or {}
+            cells.append(f"{a['communication']['mean_mb_per_frame']:.3f}" if "communication" in a else "-")
+            cells.append(f"{a['stability']['flip_rate']:.3f}" if "stability" in a else "-")
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 

@@ -1,0 +1,108 @@
+"""AP against communication volume for the methods with a bandwidth setting (beyond the paper).
+
+Each model is evaluated in the async setting at several levels of its own knob, which changes
+what is sent, not the weights (an evaluation override, like Where2comm's threshold at test time):
+
+- World4V2X (``model.comm.method: dense`` with SOM): send only the cells whose observability M
+  exceeds ``model.comm.threshold`` (0 = the dense map);
+- Where2comm / Confidence-V2X: the confidence threshold ``model.comm.threshold``;
+- ERMVP: the fraction of cells the score net keeps, ``model.comm.sample_ratio``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
+
+log = logging.getLogger(__name__)
+
+# comm method -> (override key, levels)
+KNOBS = {
+    "dense": ("model.comm.threshold", (0.0, 0.3, 0.5, 0.7, 0.9)),
+    "where2comm": ("model.comm.threshold", (0.001, 0.01, 0.05, 0.1, 0.3)),
+    "confidence": ("model.comm.threshold", (0.01, 0.05, 0.1, 0.2, 0.4)),
+    "ermvp": ("model.comm.sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5)),
+}
+
+
+def has_knob(cfg) -> bool:
+    """Whether a trained model's communication has a bandwidth setting (World4V2X's needs SOM)."""
+    c = cfg.model.comm.method
+    return c in KNOBS and (c != "dense" or cfg.model.som.enabled) and cfg.model.mode == "cooperative"
+
+
+def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: int = 0, progress: bool = True,
+                    levels: dict | None = None) -> dict:
+    """``checkpoints``: name -> checkpoint path. Returns {name: {"knob", "points": [{"level",
+    "mb_per_frame", "ap"}]}} for the models that have a knob (the others are skipped)."""
+    from .demo import load_trained
+
+    out = {}
+    for name, ck in checkpoints.items():
+        _, cfg, _ = load_trained(ck, data_root=str(data))
+        if not has_knob(cfg):
+            continue
+        key, lv = KNOBS[cfg.model.comm.method]
+        lv = (levels or {}).get(cfg.model.comm.method, lv)
+        pts = []
+        for level in lv:
+            model, c, _ = load_trained(ck, [f"{key}={level}"], str(data))
+            w = wild_for(c, "async")
+            r = results_dict(run_stream(model, c, split, w, progress=progress, max_frames=max_frames), c, w, split,
+                             describe_model(model, c, ck))
+            pts.append({"level": float(level), "mb_per_frame": r["communication"]["mean_mb_per_frame"],
+                        "log2_bytes": r["communication"]["log2_bytes"], "ap": r["ap"]})
+            log.info("%s %s=%g: %.4f MB/frame, AP@0.7 %.2f", name, key, level, pts[-1]["mb_per_frame"],
+                     100 * r["ap"]["0.7"]["global"])
+        out[name] = {"knob": key, "points": pts}
+    return out
+
+
+def bandwidth_table(res: dict) -> str:
+    lines = ["AP in % (global sort, async) against the MB each frame's non-ego messages take", "",
+             "| Method | knob | level | MB/frame | log2 bytes | AP@0.5 | AP@0.7 |", "|---|---|---|---|---|---|---|"]
+    for name, r in res.items():
+        for p in r["points"]:
+            lines.append(f"| {name} | `{r['knob']}` | {p['level']:g} | {p['mb_per_frame']:.4f} | {p['log2_bytes']:.1f} | "
+                         f"{100 * p['ap']['0.5']['global']:.2f} | {100 * p['ap']['0.7']['global']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_bandwidth(res: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for name, r in res.items():
+        pts = sorted(r["points"], key=lambda p: p["mb_per_frame"])
+        ax.plot([max(p["mb_per_frame"], 1e-6) for p in pts], [100 * p["ap"]["0.7"]["global"] for p in pts],
+                marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("MB per frame sent to the ego (log scale)")
+    ax.set_ylabel("async AP@0.7 (global sort, %)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_bandwidth_cli(checkpoints: list, data, split: str = "test", out=None, progress: bool = True,
+                      max_frames: int = 0) -> dict:
+    named = {(Path(c).stem if Path(c).is_file() else Path(c).name): c for c in checkpoints}
+    res = bandwidth_curve(named, data, split, max_frames=max_frames, progress=progress)
+    if not res:
+        raise ValueError(f"bandwidth: none of {', '.join(named)} has a bandwidth setting "
+                         f"(model.comm.method one of {', '.join(KNOBS)}; World4V2X's needs SOM)")
+    out = Path(out or "runs/bandwidth")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json({"split": split, "setting": "async", "results": res}, out / "bandwidth.json")
+    table = bandwidth_table(res)
+    (out / "bandwidth.md").write_text(table)
+    plot_bandwidth(res, out / "bandwidth.png")
+    print(table)
+    return res
