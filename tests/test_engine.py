@@ -51,7 +51,7 @@ def test_interrupted_checkpoint_write_keeps_previous(tiny_data, tmp_path, monkey
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(CheckpointError, match="disk full"):
         save_checkpoint(path, model=model, cfg=cfg, step=2)
     monkeypatch.undo()
     assert load_checkpoint(path)["step"] == 1

@@ -169,6 +169,14 @@ def _check_meta(meta, path: Path) -> dict:
                 raise DatasetError(f"{path}: vehicle {vid} lacks '{k}'")
             if not (isinstance(v[k], list) and len(v[k]) == 3):
                 raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers")
+            try:
+                arr = np.asarray(v[k], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers, got {v[k]!r}") from None
+            if not np.isfinite(arr).all():
+                raise DatasetError(f"{path}: vehicle {vid} '{k}' holds NaN or infinite values")
+        if not all(float(e) > 0 for e in v["extent"]):
+            raise DatasetError(f"{path}: vehicle {vid} 'extent' must be positive half-sizes, got {v['extent']}")
     meta["vehicles"] = {int(k): v for k, v in veh.items()}
     return meta
 

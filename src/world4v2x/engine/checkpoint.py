@@ -32,8 +32,12 @@ def save_checkpoint(path, *, model, cfg: Config, optimizer=None, step: int = 0, 
         "extra": extra or {},
     }
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)  # the previous checkpoint at ``path`` is left as it was
+        raise CheckpointError(f"{path}: cannot write the checkpoint ({exc})") from exc
     return path
 
 
@@ -58,7 +62,8 @@ def load_checkpoint(path, map_location="cpu", prefer: str = "best") -> dict:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt file; name the file
-        raise CheckpointError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {exc})") from exc
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"{path}: cannot load checkpoint ({type(exc).__name__}: {first})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != "world4v2x-checkpoint-1":
         raise CheckpointError(f"{path}: not a world4v2x checkpoint")
     ckpt["path"] = str(path)

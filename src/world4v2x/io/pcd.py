@@ -51,10 +51,17 @@ def _layout(header: dict, path):
     counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
         raise PCDError(f"{path}: FIELDS, SIZE, TYPE and COUNT have different lengths")
-    if "POINTS" in header:
-        n = int(header["POINTS"][0])
-    else:
-        n = int(header.get("WIDTH", ["0"])[0]) * int(header.get("HEIGHT", ["1"])[0])
+    for f, t, s in zip(fields, types, sizes):
+        if (t, s) not in _NP_TYPES:
+            raise PCDError(f"{path}: field '{f}': unsupported TYPE/SIZE {t}{s} (expected F4/F8, U1-U8, I1-I8)")
+    wh = None
+    if "WIDTH" in header:
+        wh = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
+    n = int(header["POINTS"][0]) if "POINTS" in header else (wh or 0)
+    if wh is not None and wh != n:
+        raise PCDError(f"{path}: header disagrees with itself: WIDTH x HEIGHT = {wh} but POINTS = {n}")
+    if n < 0:
+        raise PCDError(f"{path}: negative point count {n} in the header")
     for f in ("x", "y", "z"):
         if f not in fields:
             raise PCDError(f"{path}: no '{f}' field (fields: {fields})")
@@ -102,8 +109,8 @@ def read_pcd(path) -> np.ndarray:
                 # check below turns that into a clear error
                 warnings.simplefilter("ignore", DeprecationWarning)
                 vals = np.fromstring(body, dtype=np.float64, sep=" ") if body.strip() else np.zeros(0)
-        except ValueError as exc:  # pragma: no cover
-            raise PCDError(f"{path}: unparsable ASCII body: {exc}") from exc
+        except ValueError as exc:
+            raise PCDError(f"{path}: unparsable ASCII body (non-numeric data): {exc}") from exc
         if vals.size != n * width:
             raise PCDError(
                 f"{path}: ASCII body holds {vals.size} numbers, header promises {n} points x {width} "
@@ -124,8 +131,11 @@ def read_pcd(path) -> np.ndarray:
         except KeyError as exc:
             raise PCDError(f"{path}: unsupported TYPE/SIZE {exc}") from exc
         need = n * dt.itemsize
-        if len(raw) - start < need:
-            raise PCDError(f"{path}: binary body is {len(raw) - start} bytes, {need} expected (truncated)")
+        have = len(raw) - start
+        # one trailing newline is tolerated; anything else means header and body disagree
+        if have < need or (have > need and not (have == need + 1 and raw.endswith(b"\n"))):
+            what = "truncated" if have < need else "trailing data: the header describes fewer points"
+            raise PCDError(f"{path}: binary body is {have} bytes, {need} expected ({what})")
         arr = np.frombuffer(raw, dtype=dt, count=n, offset=start)
         cols = {f: arr[f] for f in fields}
     elif kind == "binary_compressed":
@@ -138,6 +148,8 @@ def read_pcd(path) -> np.ndarray:
     if not np.isfinite(out[:, :3]).all():
         bad = int((~np.isfinite(out[:, :3])).any(axis=1).sum())
         raise PCDError(f"{path}: {bad} points with NaN or infinite coordinates")
+    if not np.isfinite(out[:, 3]).all():
+        raise PCDError(f"{path}: {int((~np.isfinite(out[:, 3])).sum())} points with NaN or infinite intensity")
     return out
 
 
@@ -160,6 +172,15 @@ def write_pcd(path, points: np.ndarray, binary: bool = False) -> None:
     )
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
+    try:
+        _write_body(tmp, header, pts, rgb, n, binary)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing half-written is left, the old file stays
+        raise
+
+
+def _write_body(tmp: Path, header: str, pts: np.ndarray, rgb: np.ndarray, n: int, binary: bool) -> None:
     with open(tmp, "wb") as fh:
         fh.write(header.encode("ascii"))
         if binary:
@@ -173,4 +194,3 @@ def write_pcd(path, points: np.ndarray, binary: bool = False) -> None:
             flat[:, :3] = pts[:, :3].astype(np.float64)
             flat[:, 3] = rgb.astype(np.int64)
             fh.write((fmt % tuple(flat.ravel())).encode("ascii"))
-    os.replace(tmp, path)
