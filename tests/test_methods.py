@@ -295,3 +295,24 @@ def test_v2xvit_ego_only_queries_equal_the_ego_row_of_all_queries():
     valid = torch.ones(30, 3, dtype=torch.bool)
     valid[:5, 2] = False
     torch.testing.assert_close(att(x, types, valid, 1), att(x, types, valid)[:, :1])
+
+
+def test_api_arrays_of_an_early_fusion_model_are_merged(tiny_data, tmp_path):
+    """detect_arrays on an early-fusion checkpoint gives what the data layer's merged frame gives."""
+    from world4v2x.api import StreamingDetector
+    from world4v2x.data.batch import prepare_frame
+    from world4v2x.engine.checkpoint import save_checkpoint
+
+    cfg = method_cfg("early", tiny_data)
+    torch.manual_seed(0)
+    ck = save_checkpoint(tmp_path / "early.pt", model=build_model(cfg), cfg=cfg)
+    det = StreamingDetector(ck, device="cpu")
+    base = CoopDataset(cfg.data, cfg.wild, "test")
+    scn = base.scenarios[0]
+    s = base.sample(scn, 0, base.test_ego(scn))
+    want = det.detect(prepare_frame(s, cfg))
+    det.reset()
+    got = det.detect_arrays([a.points for a in s.agents], [a.pose for a in s.agents], [a.is_rsu for a in s.agents],
+                            scene=scn.name)
+    assert det.last_output.messages[0][0].kind == "points"
+    torch.testing.assert_close(torch.as_tensor(got[0]), torch.as_tensor(want[0]))

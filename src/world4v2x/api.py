@@ -14,7 +14,7 @@ import torch
 
 from .data import FrameInput, Sample, collate, prepare_frame
 from .data.dataset import frame_seed
-from .data.batch import voxelize_agents
+from .data.batch import merge_in_ego_frame, voxelize_agents
 from .engine.demo import load_trained
 from .engine.evaluate import boxes_from_output
 from .geometry import relative_transform
@@ -98,6 +98,10 @@ class StreamingDetector:
         """The caller's own arrays: per agent (N, 4) x, y, z, intensity in its LiDAR frame and its
         6-vector pose ``[x, y, z, roll, yaw, pitch]`` (deg, CARLA convention); agent 0 is the ego."""
         points, poses, is_rsu = check_arrays(points, poses, is_rsu)
+        sent = 0
+        if self.cfg.model.mode == "early":  # early fusion: one merged cloud in the ego frame
+            union, sent = merge_in_ego_frame(points, poses)
+            points, poses, is_rsu = [union], poses[:1], is_rsu[:1]
         pillars = voxelize_agents(points, self.cfg)
         start = self._last_pose is None
         motion = np.eye(4) if start else relative_transform(self._last_pose, poses[0])  # T(ego t-1 -> ego t)
@@ -105,6 +109,6 @@ class StreamingDetector:
         n = len(points)
         fin = FrameInput(pillars, poses, motion, np.zeros(n, np.int64), np.asarray(is_rsu, bool),
                          np.zeros((0, 7), np.float32), np.zeros(0, np.int64), scene, self._frame, 0, start,
-                         frame_seed(scene, self._frame), list(range(n)))
+                         frame_seed(scene, self._frame), list(range(n)), points_sent=sent)
         self._frame += 1
         return self.detect(fin)

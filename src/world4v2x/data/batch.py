@@ -73,23 +73,29 @@ def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None =
     )
 
 
-def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
-    poses = np.stack([a.pose for a in sample.agents])
-    to_ego = pairwise_transforms(poses)[:, 0]  # (L, 4, 4) agent j -> ego
-    clouds = [sample.agents[0].points]
-    for a, t in zip(sample.agents[1:], to_ego[1:]):
-        p = np.asarray(a.points, np.float32)
+def merge_in_ego_frame(points: list, poses: np.ndarray) -> tuple[np.ndarray, int]:
+    """Early fusion: per-agent (N, 4) clouds in their own frames and (L, 6) transmitted poses (ego
+    first) -> the union cloud in the ego frame and the number of points the others sent."""
+    to_ego = pairwise_transforms(np.asarray(poses, np.float64))[:, 0]  # (L, 4, 4) agent j -> ego
+    clouds = [np.asarray(points[0], np.float32)]
+    for p, t in zip(points[1:], to_ego[1:]):
+        p = np.asarray(p, np.float32)
         moved = p.copy()
         moved[:, :3] = (p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
         clouds.append(moved)
-    union = np.concatenate(clouds) if clouds else np.zeros((0, 4), np.float32)
+    return np.concatenate(clouds), int(sum(len(c) for c in clouds[1:]))
+
+
+def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
+    poses = np.stack([a.pose for a in sample.agents])
+    union, sent = merge_in_ego_frame([a.points for a in sample.agents], poses)
     ego = sample.agents[0]
     return FrameInput(
         pillars=voxelize_agents([union], cfg, rng), poses=poses[:1], ego_motion=sample.ego_motion,
         delay=np.zeros(1, np.int64), is_rsu=np.array([ego.is_rsu]), gt_boxes=sample.gt_boxes.astype(np.float32),
         gt_ids=sample.gt_ids.astype(np.int64), scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
         scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=sample.gt_class,
-        speed=np.array([ego.speed], np.float32), points_sent=int(sum(len(c) for c in clouds[1:])),
+        speed=np.array([ego.speed], np.float32), points_sent=sent,
     )
 
 

@@ -114,6 +114,7 @@ def wild_for(cfg: Config, setting: str) -> WildConfig:
 def describe_model(model, cfg: Config, source: str) -> dict:
     net = model.module if hasattr(model, "module") else model
     return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion,
+            "comm": cfg.model.comm.method,
             "som": cfg.model.som.enabled, "tce": cfg.model.tce.enabled, "cdr": cfg.model.cdr.enabled,
             "cdr_steps": cfg.model.cdr.steps, "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
 
