@@ -153,6 +153,8 @@ def test_broken_checkpoints_are_one_line_errors(tiny_data, tmp_path, capsys, con
     (["train", "tiny", "train.lr"], "override 'train.lr' must look like key.sub=value"),
     (["train", "tiny", "model.nope=1"], "unknown key 'model.nope'"),
     (["train", "tiny", "train.batch_size=two"], "'train.batch_size' must be an integer"),
+    (["table", "nonsense"], "'nonsense' must look like NAME=RESULTS.json"),
+    (["table", "a={tmp}/junk.json"], "junk.json: cannot read results"),
 ])
 def test_cli_argument_errors_are_one_line(tmp_path, capsys, args, match):
     (tmp_path / "junk.json").write_text("{not json")
@@ -200,3 +202,15 @@ def test_full_disk_while_checkpointing_keeps_the_previous_checkpoint(tiny_data, 
     assert "latest.pt" in str(err.value) and "No space left" in str(err.value)
     assert ck.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
     assert load_checkpoint(ck)["step"] == 3
+
+
+def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsys):
+    cfg = load_config("tiny", [f"data.root={tiny_data}"])
+    ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
+    assert main(["-q", "eval", str(ck), "--data", str(tiny_data), "--out", str(tmp_path / "ev"), "--max-frames", "6"]) == 0
+    capsys.readouterr()
+    assert main(["-q", "table", f"a={tmp_path / 'ev'}", f"b={tmp_path / 'ev' / 'results.json'}", "--ref", "a"]) == 0
+    out = capsys.readouterr().out
+    assert "global sort" in out and "local sort" in out and "| b |" in out and "MB/frame" in out
+    assert "| b | +0.00 [+0.00, +0.00]" in out  # a row against itself
+    assert main(["-q", "table", f"a={tmp_path / 'ev'}", "--ref", "zz"]) == 2

@@ -141,6 +141,52 @@ def _cmd_sweep(a) -> int:
     return 0
 
 
+def _cmd_table(a) -> int:
+    """Table 1 from separately evaluated results.json files: ``name=RESULTS`` pairs."""
+    import json
+
+    from .eval import method_table
+    from .eval.bootstrap import paired_bootstrap
+
+    rows = {}
+    for item in a.results:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            print(f"error: table: '{item}' must look like NAME=RESULTS.json", file=sys.stderr)
+            return 2
+        p = Path(path)
+        p = p / "results.json" if p.is_dir() else p
+        try:
+            r = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            print(f"error: {p}: cannot read results ({exc})", file=sys.stderr)
+            return 2
+        if not all(isinstance(r.get(s), dict) and "ap" in r[s] for s in ("sync", "async")):
+            print(f"error: {p}: results need both settings (eval --setting both)", file=sys.stderr)
+            return 2
+        rows[name] = r
+    out = [method_table(rows, "global"), method_table(rows, "local")]
+    if a.ref:
+        if a.ref not in rows:
+            print(f"error: table --ref {a.ref}: not one of {', '.join(rows)}", file=sys.stderr)
+            return 2
+        out += [f"{a.ref} minus each row, AP % (global sort), 95 % paired bootstrap over scenarios", "",
+                "| Row | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|"]
+        for name, r in rows.items():
+            if name == a.ref:
+                continue
+            cells = []
+            for s in ("sync", "async"):
+                cmp = paired_bootstrap(rows[a.ref][s], r[s])
+                for t in ("0.5", "0.7"):
+                    v = cmp["ap"][t]["global"]
+                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
+            out.append(f"| {name} | " + " | ".join(cells) + " |")
+        out.append("\n`*`: the interval excludes zero.")
+    print("\n".join(out))
+    return 0
+
+
 def _cmd_bandwidth(a) -> int:
     from .engine.bandwidth import run_bandwidth_cli
 
@@ -243,6 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None, help="also write the comparison here")
     s.set_defaults(fn=_cmd_compare)
+
+    s = sub.add_parser("table", help="Table 1 (both sort orders, MB/frame, flip rate) from results.json files")
+    s.add_argument("results", nargs="+", help="NAME=RESULTS.json (or NAME=EVAL_FOLDER), in row order")
+    s.add_argument("--ref", default=None, help="also print REF minus every row with a paired bootstrap interval")
+    s.set_defaults(fn=_cmd_table)
 
     s = sub.add_parser("bandwidth", help="AP@0.7 against MB per frame at each level of the models' bandwidth setting (async)")
     s.add_argument("checkpoints", nargs="+", help="checkpoints or run folders (World4V2X, Where2comm, ERMVP, Confidence-V2X)")
