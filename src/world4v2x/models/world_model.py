@@ -20,7 +20,7 @@ import torch.nn as nn
 
 from ..config import Config
 from ..geometry.warp import warp_bev, warp_with_validity
-from ..interfaces import CoopBatch, Message, feature_message, split_by_agent
+from ..interfaces import CoopBatch, Message, split_by_agent
 from ..precision import autocast, full_precision, use_bf16
 from .comm import CommContext, build_comm
 from .encoder import PointPillars

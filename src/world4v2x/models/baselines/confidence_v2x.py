@@ -15,31 +15,19 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ...interfaces import feature_message, split_by_agent
-from ..comm import CommContext, CommResult, ConfidenceMap, register_comm, select_cells
+from ...interfaces import split_by_agent
+from ..comm import ConfidenceSelectComm, register_comm
 from ..fusion import FusionContext, register_fusion
 
 
 @register_comm("confidence")
-class ConfidenceComm(nn.Module):
-    frame = "sender"
-    CONFIG_KEYS = ("threshold", "smooth_sigma")
+class ConfidenceComm(ConfidenceSelectComm):
+    """The sent cells carry their confidence value too (the receiver's gate reads it)."""
+
+    send_confidence = True
 
     def __init__(self, *, channels: int, som: bool, threshold: float = 0.05, smooth_sigma: float = 1.0):
-        super().__init__()
-        self.channels, self.threshold = channels, threshold
-        self.conf = ConfidenceMap(smooth_sigma)
-
-    def forward(self, x, m, is_ego, ctx: CommContext) -> CommResult:
-        with torch.no_grad():
-            conf = self.conf(ctx.confidence(x))
-            sel = select_cells(conf, self.threshold, self.training)
-            sel[is_ego] = 1.0
-        cells = sel.flatten(1).sum(1).long().tolist()
-        hw = x.shape[-2] * x.shape[-1]
-        msgs = [None if bool(e) else feature_message(self.channels + 1, cells[i], hw, torch.float32, True)
-                for i, e in enumerate(is_ego.tolist())]
-        return CommResult(x * sel, m * sel, msgs, aux={"confidence": conf * sel})
+        super().__init__(channels=channels, som=som, threshold=threshold, smooth_sigma=smooth_sigma)
 
 
 @register_fusion("confidence_v2x")

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ...interfaces import Message, feature_message, split_by_agent
+from ...interfaces import Message, feature_message
 from ..comm import CommContext, CommResult, ConfidenceMap, register_comm, select_cells
 from ..fusion import FusionContext, register_fusion
 from .where2comm import MultiScaleAttentionFusion

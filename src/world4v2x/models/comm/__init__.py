@@ -20,18 +20,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ...interfaces import CoopBatch, Message, feature_message
+from ..registry import registrar
 
 COMMS: dict = {}
 
 
-def register_comm(name: str):
-    def deco(cls):
-        if name in COMMS:
-            raise ValueError(f"communication '{name}' registered twice")
-        COMMS[name] = cls
-        return cls
-
-    return deco
+register_comm = registrar(COMMS, "communication")
 
 
 def build_comm(cfg, *, channels: int, som: bool) -> nn.Module:
@@ -108,6 +102,35 @@ def select_cells(conf: torch.Tensor, threshold: float, training: bool) -> torch.
     return (rank < k[:, None]).to(conf.dtype).view(n, 1, h, w)
 
 
+class ConfidenceSelectComm(nn.Module):
+    """Sender-frame selection by the spatial confidence map (sigmoid of the agent's own heatmap,
+    Gaussian-smoothed): a non-ego agent sends the cells above ``threshold`` at inference (a random
+    top-K in training), with ``send_confidence`` also each sent cell's confidence value. Bytes =
+    sent cells x (C [+ 1]) fp32 + a 1-bit occupancy map. ``aux``: the confidence map (zero where
+    not sent when it travels with the features) and the selection."""
+
+    frame = "sender"
+    CONFIG_KEYS = ("threshold", "smooth_sigma")
+    send_confidence = False
+
+    def __init__(self, *, channels: int, som: bool, threshold: float = 0.01, smooth_sigma: float = 1.0):
+        super().__init__()
+        self.channels, self.threshold = channels, threshold
+        self.conf = ConfidenceMap(smooth_sigma)
+
+    def forward(self, x, m, is_ego, ctx: CommContext) -> CommResult:
+        with torch.no_grad():
+            conf = self.conf(ctx.confidence(x))
+            sel = select_cells(conf, self.threshold, self.training)
+            sel[is_ego] = 1.0
+        cells = sel.flatten(1).sum(1).long().tolist()
+        hw = x.shape[-2] * x.shape[-1]
+        c = self.channels + (1 if self.send_confidence else 0)
+        msgs = _messages(is_ego, lambda i: feature_message(c, cells[i], hw, torch.float32, True))
+        return CommResult(x * sel, m * sel, msgs,
+                          aux={"confidence": conf * sel if self.send_confidence else conf, "selected": sel})
+
+
 def _messages(is_ego: torch.Tensor, make) -> list:
     return [None if bool(e) else make(i) for i, e in enumerate(is_ego.tolist())]
 
@@ -137,5 +160,5 @@ class DenseComm(nn.Module):
                           _messages(is_ego, lambda i: feature_message(c, cells[i], hw, torch.float32, True)))
 
 
-__all__ = ["COMMS", "CommContext", "CommResult", "ConfidenceMap", "DenseComm", "Message", "build_comm",
+__all__ = ["COMMS", "CommContext", "CommResult", "ConfidenceMap", "ConfidenceSelectComm", "DenseComm", "Message", "build_comm",
            "gaussian_kernel", "register_comm", "select_cells"]

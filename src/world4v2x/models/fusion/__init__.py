@@ -17,6 +17,7 @@ import torch.nn as nn
 from dataclasses import dataclass, field
 
 from ...interfaces import split_by_agent
+from ..registry import registrar
 
 FUSIONS: dict = {}
 
@@ -36,14 +37,7 @@ class FusionContext:
     aux: dict = field(default_factory=dict)
 
 
-def register_fusion(name: str):
-    def deco(cls):
-        if name in FUSIONS:
-            raise ValueError(f"fusion '{name}' registered twice")
-        FUSIONS[name] = cls
-        return cls
-
-    return deco
+register_fusion = registrar(FUSIONS, "fusion")
 
 
 def build_fusion(name: str, channels: int, args=None) -> nn.Module:
