@@ -2,7 +2,8 @@
 # How checkpoints/demo/{world4v2x,framewise}.pt were made (checkpoints/demo/README.md): Model 3 is
 # pre-trained, then every cooperative row is fine-tuned from it with the same length and rate.
 # One training at a time (2 CPU cores). PRE / FT: epochs of the two stages (12 / 8 shipped).
-# ROWS: the rows to fine-tune (default: world4v2x framewise; add no_som no_tce for Table 2).
+# ROWS: the rows to fine-tune (default: world4v2x framewise; add no_som no_tce for Table 2, and
+# maxfuse attfuse v2xvit where2comm late early ermvp select2col confidence_v2x cost for Table 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

@@ -306,8 +306,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--data", default="data/demo")
-    s.add_argument("--train", action="store_true", help="train the recipe from scratch instead of evaluating the shipped "
-                                                        "checkpoints/demo/*.pt (about 15 min on 2 CPU cores)")
+    s.add_argument("--train", action="store_true", help="train the Table 2 recipe (a short version) from scratch instead of "
+                                                        "evaluating the shipped checkpoints/demo/*.pt; the comparison rows are "
+                                                        "trained by scripts/train_pretrained.sh")
     s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     s.add_argument("--workers", type=int, default=2, help="simulator processes")
     s.add_argument("--seed", type=int, default=0, help="simulator seed when the data folder has to be written")
