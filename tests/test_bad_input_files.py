@@ -154,6 +154,7 @@ def test_broken_checkpoints_are_one_line_errors(tiny_data, tmp_path, capsys, con
     (["train", "tiny", "model.nope=1"], "unknown key 'model.nope'"),
     (["train", "tiny", "train.batch_size=two"], "'train.batch_size' must be an integer"),
     (["table", "nonsense"], "'nonsense' must look like NAME=RESULTS.json"),
+    (["compare", "{tmp}/a.json,{tmp}/b.json", "{tmp}/c.json"], "2 results for A but 1 for B"),
     (["table", "a={tmp}/junk.json"], "junk.json: cannot read results"),
 ])
 def test_cli_argument_errors_are_one_line(tmp_path, capsys, args, match):
@@ -214,3 +215,9 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     assert "global sort" in out and "local sort" in out and "| b |" in out and "MB/frame" in out
     assert "| b | +0.00 [+0.00, +0.00]" in out  # a row against itself
     assert main(["-q", "table", f"a={tmp_path / 'ev'}", "--ref", "zz"]) == 2
+    # compare over several seeds: the same results twice per side give a zero mean difference
+    ev = str(tmp_path / "ev")
+    capsys.readouterr()
+    assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev}"]) == 0
+    out = capsys.readouterr().out
+    assert "mean of 2 seeds" in out and "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out

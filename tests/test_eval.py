@@ -134,3 +134,37 @@ def test_communication_volume():
     assert message_bytes((64, 32, 64), torch.float32, mask) == 4 * 64 * 64 * 4 + 32 * 64 // 8
     s = summarize_comm([2**20, 2**20 * 3])
     assert s["mean_mb_per_frame"] == pytest.approx(2.0) and s["log2_bytes"] == pytest.approx(21.0)
+
+
+def _results(per):
+    """A results dict with per-scenario match records: {name: (scores, tp, num_gt)} at IoU 0.5."""
+    return {"thresholds": ["0.5"], "ap": {"0.5": {}},
+            "per_scenario": {n: {"scores": list(s), "tp": [list(t)], "num_gt": g} for n, (s, t, g) in per.items()}}
+
+
+def test_paired_bootstrap_exact_and_intervals():
+    from world4v2x.eval.ap import ap_from_matches
+    from world4v2x.eval.bootstrap import CompareError, paired_bootstrap, pooled_bootstrap
+
+    rng = np.random.default_rng(0)
+    per_a, per_b = {}, {}
+    for i in range(6):
+        s = rng.random(10)
+        per_a[f"s{i}"] = (s, [True] * 8 + [False] * 2, 10)  # A finds 8 of 10 in every scenario
+        per_b[f"s{i}"] = (s, [True] * 4 + [False] * 6, 10)  # B finds 4
+    a, b = _results(per_a), _results(per_b)
+    same = paired_bootstrap(a, a, n_boot=200)
+    v = same["ap"]["0.5"]["global"]
+    assert v["diff"] == 0 and v["low"] == 0 and v["high"] == 0 and not v["excludes_zero"]
+    cmp = paired_bootstrap(a, b, n_boot=200)["ap"]["0.5"]["global"]
+    sc = np.concatenate([per_a[n][0] for n in sorted(per_a)])
+    want_a = ap_from_matches(sc, np.concatenate([per_a[n][1] for n in sorted(per_a)])[None], 60, (0.5,))["0.5"]["global"]
+    assert cmp["a"] == pytest.approx(100 * want_a) and cmp["diff"] > 0 and cmp["excludes_zero"]
+    # several seeds: the statistic is the seed mean; one pair is the plain paired bootstrap
+    one = pooled_bootstrap([(a, b)], n_boot=200)["ap"]["0.5"]["global"]
+    assert one["diff"] == pytest.approx(cmp["diff"]) and one["low"] == pytest.approx(cmp["low"])
+    two = pooled_bootstrap([(a, b), (a, a)], n_boot=200)["ap"]["0.5"]["global"]
+    assert two["diff"] == pytest.approx(cmp["diff"] / 2) and two["per_seed"] == pytest.approx([cmp["diff"], 0.0])
+    other = _results({"x": per_a["s0"]})
+    with pytest.raises(CompareError, match="different scenarios"):
+        paired_bootstrap(a, other)

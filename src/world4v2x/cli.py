@@ -104,29 +104,44 @@ def _cmd_eval(a) -> int:
     return 0
 
 
-def _cmd_compare(a) -> int:
+def _read_results(path: str):
     import json
 
-    from .eval.bootstrap import compare_table, paired_bootstrap
+    p = Path(path)
+    p = p / "results.json" if p.is_dir() else p
+    try:
+        return json.loads(p.read_text()), None
+    except (OSError, json.JSONDecodeError) as exc:
+        return None, f"error: {p}: cannot read results ({exc})"
 
-    res = []
-    for path in (a.results_a, a.results_b):
-        p = Path(path)
-        p = p / "results.json" if p.is_dir() else p
-        try:
-            res.append(json.loads(p.read_text()))
-        except (OSError, json.JSONDecodeError) as exc:
-            print(f"error: {p}: cannot read results ({exc})", file=sys.stderr)
-            return 2
-    settings = [s for s in res[0] if s in res[1] and isinstance(res[0][s], dict) and "ap" in res[0][s]]
+
+def _cmd_compare(a) -> int:
+    from .eval.bootstrap import compare_table, pooled_bootstrap
+
+    # A and B may each be a comma-separated list: the same methods' results of several training
+    # seeds, paired in order (the statistic is then the seed mean of A - B)
+    lists = [a.results_a.split(","), a.results_b.split(",")]
+    if len(lists[0]) != len(lists[1]):
+        print(f"error: compare: {len(lists[0])} results for A but {len(lists[1])} for B (one per seed each)", file=sys.stderr)
+        return 2
+    res = [[], []]
+    for k in (0, 1):
+        for path in lists[k]:
+            r, err = _read_results(path)
+            if err:
+                print(err, file=sys.stderr)
+                return 2
+            res[k].append(r)
+    settings = [s for s in res[0][0] if all(isinstance(r.get(s), dict) and "ap" in r[s] for r in res[0] + res[1])]
     if not settings:
         print(f"error: {a.results_a} and {a.results_b} share no evaluated setting", file=sys.stderr)
         return 2
     out = {}
     for setting in settings:
-        cmp = paired_bootstrap(res[0][setting], res[1][setting], n_boot=a.n_boot, seed=a.seed)
+        cmp = pooled_bootstrap([(ra[setting], rb[setting]) for ra, rb in zip(*res)], n_boot=a.n_boot, seed=a.seed)
         out[setting] = cmp
-        print(compare_table(cmp, setting, a.results_a, a.results_b) + "\n")
+        label = (lambda x: x if len(lists[0]) == 1 else f"mean of {len(lists[0])} seeds: {x}")  # noqa: E731
+        print(compare_table(cmp, setting, label(a.results_a), label(a.results_b)) + "\n")
     if a.json:
         from .engine.evaluate import write_json
 
@@ -283,8 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=_cmd_sweep)
 
     s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")
-    s.add_argument("results_a", help="results.json (or its folder) of method A")
-    s.add_argument("results_b", help="results.json (or its folder) of method B, same split")
+    s.add_argument("results_a", help="results.json (or its folder) of method A; A1,A2,... for several training seeds")
+    s.add_argument("results_b", help="results.json (or its folder) of method B, same split; B1,B2,... paired with A's")
     s.add_argument("--n-boot", type=int, default=2000, help="bootstrap replicates")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None, help="also write the comparison here")

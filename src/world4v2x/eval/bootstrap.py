@@ -34,6 +34,44 @@ def _ap(recs, idx, order: str) -> float:
 def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
     """``res_a``/``res_b``: one setting's results (with ``per_scenario``). Returns, per threshold
     and order, AP of A, AP of B, A - B and its ``level`` interval (AP in %), plus the scenario count."""
+    return pooled_bootstrap([(res_a, res_b)], n_boot, seed, level)
+
+
+def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+    """Several training seeds of the same two methods: ``pairs`` = [(res_a, res_b), ...], one per
+    seed, all on the same split. The statistic is the seed-mean of A - B; every replicate draws
+    ONE multiset of scenarios and applies it to every seed's pair, so the interval covers both the
+    scenario sampling and (through the mean) the seeds actually trained. ``a`` / ``b`` are seed
+    means; ``per_seed`` the seeds' own differences. With one pair this is ``paired_bootstrap``."""
+    if not pairs:
+        raise CompareError("no pair of results to compare")
+    for res_a, res_b in pairs:
+        _check_pair(res_a, res_b)
+    names = sorted(pairs[0][0]["per_scenario"])
+    for res_a, _ in pairs[1:]:
+        if sorted(res_a["per_scenario"]) != names:
+            raise CompareError("the seeds' results cover different scenarios: the same split is needed for every seed")
+    thr = pairs[0][0].get("thresholds") or list(pairs[0][0]["ap"])
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
+    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "seeds": len(pairs), "ap": {}}
+    full = np.arange(len(names))
+    for k, t in enumerate(thr):
+        recs = [(_records(a["per_scenario"], names, k), _records(b["per_scenario"], names, k)) for a, b in pairs]
+        out["ap"][t] = {}
+        for order in ("global", "local"):
+            a = np.array([_ap(ra, full, order) for ra, _ in recs])
+            b = np.array([_ap(rb, full, order) for _, rb in recs])
+            d = np.array([np.mean([_ap(ra, idx, order) - _ap(rb, idx, order) for ra, rb in recs]) for idx in draws])
+            lo, hi = np.percentile(d, [lo_q, hi_q])
+            out["ap"][t][order] = {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(),
+                                   "low": 100 * lo, "high": 100 * hi, "excludes_zero": bool(lo > 0 or hi < 0),
+                                   "per_seed": [100 * v for v in (a - b)]}
+    return out
+
+
+def _check_pair(res_a: dict, res_b: dict) -> None:
     for name, r in (("A", res_a), ("B", res_b)):
         if "per_scenario" not in r:
             raise CompareError(f"results {name} hold no per-scenario records (written before `compare` existed: "
@@ -45,23 +83,6 @@ def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0
     for n in pa:
         if pa[n]["num_gt"] != pb[n]["num_gt"]:
             raise CompareError(f"scenario {n}: {pa[n]['num_gt']} vs {pb[n]['num_gt']} GT boxes: not the same ground truth")
-    names = sorted(pa)
-    thr = res_a.get("thresholds") or list(res_a["ap"])
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
-    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
-    out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "ap": {}}
-    full = np.arange(len(names))
-    for k, t in enumerate(thr):
-        ra, rb = _records(pa, names, k), _records(pb, names, k)
-        out["ap"][t] = {}
-        for order in ("global", "local"):
-            a, b = _ap(ra, full, order), _ap(rb, full, order)
-            d = np.array([_ap(ra, idx, order) - _ap(rb, idx, order) for idx in draws])
-            lo, hi = np.percentile(d, [lo_q, hi_q])
-            out["ap"][t][order] = {"a": 100 * a, "b": 100 * b, "diff": 100 * (a - b), "low": 100 * lo, "high": 100 * hi,
-                                   "excludes_zero": bool(lo > 0 or hi < 0)}
-    return out
 
 
 def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
