@@ -46,6 +46,8 @@ VARIANTS = {
 # the comparison methods: a shipped config per preset instead of overrides
 METHODS = ("late", "early", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
 VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
+# OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py)
+VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 
 
@@ -104,6 +106,8 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     else:
         cfg = load_config(cfg_name, [*var, f"compute.precision={precision}"])
     dev = torch.device(device)
+    if variant == "opencood_attfuse_ref":
+        return _reference_child(cfg, agents, pillars, dev, reps, threads, precision)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
     frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
     model.reset()
@@ -149,6 +153,39 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
         out["fps"] = 1000.0 / out["total_ms"]
         out["gpu"] = torch.cuda.get_device_name()
     return out
+
+
+def _reference_child(cfg, agents, pillars, dev, reps, threads, precision) -> dict:
+    """Times OpenCOOD's AttFuse graph (opencood_ref.py) on the same synthetic frames, fp32 or bf16."""
+    import torch
+
+    from opencood_ref import OpenCOODAttFuseRef
+    from world4v2x.precision import autocast, describe, use_bf16
+
+    nx, ny, _ = cfg.grid_size
+    model = OpenCOODAttFuseRef(nx=nx, ny=ny, voxel=tuple(cfg.data.voxel_size), origin=tuple(cfg.data.lidar_range[:3]))
+    model = model.to(dev).eval()
+    bf16 = use_bf16(precision, dev)
+    if bf16:
+        model = model.to(memory_format=torch.channels_last)
+    frames = [synthetic_batch(cfg, agents, pillars, f, dev) for f in range(reps + 1)]
+    totals = []
+    with torch.no_grad(), autocast(bf16, dev):
+        for i, b in enumerate(frames):
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            model(b.pillars, b.pillar_counts, b.pillar_coords, b.record_len.tolist())
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            if i > 0:
+                totals.append(1000.0 * (time.perf_counter() - t0))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"total_ms": statistics.median(totals), "ego_side_ms": float("nan"), "precision": describe(precision, dev),
+            "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()), "bytes_sent": 0,
+            "stages_ms": {}, "frames": len(totals), "agents": agents, "pillars_per_agent": pillars,
+            "grid": [nx, ny], "device": str(dev), "threads": threads,
+            "note": "OpenCOOD AttFuse graph rebuilt for timing (benchmarks/opencood_ref.py), not OpenCOOD's code"}
 
 
 def main() -> int:
