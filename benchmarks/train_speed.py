@@ -97,6 +97,9 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--baseline-src", default=None, help="another checkout's src/ to time as well (fp32), e.g. main before a change")
+    ap.add_argument("--baseline-data", default=None,
+                    help="the dataset for the baseline (default --data): a copy prepared by the baseline's own code, "
+                         "whose cache format may differ (so that neither side reads uncached sources)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()
@@ -105,10 +108,11 @@ def main() -> None:
         return
     variants = [(f"baseline {a.baseline_src}", "fp32", a.baseline_src)] if a.baseline_src else []
     variants += [(p, p, None) for p in a.precisions]
+    data_of = {f"baseline {a.baseline_src}": a.baseline_data or a.data}
     best: dict = {}
     for _ in range(a.repeats):
         for label, prec, src in variants:
-            cmd = [sys.executable, __file__, "--child", "--config", a.config, "--data", a.data, "--precisions", prec,
+            cmd = [sys.executable, __file__, "--child", "--config", a.config, "--data", data_of.get(label, a.data), "--precisions", prec,
                    "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
                    *a.overrides]
             env = dict(os.environ)
