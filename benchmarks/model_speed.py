@@ -195,7 +195,7 @@ def main() -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--reps", type=int, default=None, help="timed frames (default 3 for opv2v, 10 for demo)")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
-    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--variants", default=None, help="comma-separated (default: every variant the preset has)")
     ap.add_argument("--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16, auto")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -204,7 +204,8 @@ def main() -> int:
         print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions)))
         return 0
     res = {}
-    for v in a.variants.split(","):
+    names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items() if not isinstance(d, dict) or a.preset in d]
+    for v in names:
         for prec in a.precisions.split(","):
             r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
                                 "--threads", str(a.threads), "--precisions", prec, "--child", v], capture_output=True,
