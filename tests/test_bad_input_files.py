@@ -164,12 +164,19 @@ def test_cli_argument_errors_are_one_line(tmp_path, capsys, args, match):
     assert rc == 2 and match in err and "Traceback" not in err and err.count("\n") == 1
 
 
-def test_out_pointing_at_a_file_is_refused(tiny_data, tmp_path, capsys):
+@pytest.mark.parametrize("cmd", ["train", "eval", "sweep", "bandwidth"])
+def test_out_pointing_at_a_file_is_refused(tiny_data, tmp_path, capsys, cmd):
     f = tmp_path / "afile"
     f.write_text("mine")
-    rc = main(["-q", "train", "tiny", f"data.root={tiny_data}", "train.max_steps=1", "--out", str(f)])
+    cfg = load_config("tiny", [f"data.root={tiny_data}"])
+    ck = str(save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg))
+    args = {"train": ["train", "tiny", f"data.root={tiny_data}", "train.max_steps=1"],
+            "eval": ["eval", ck, "--data", str(tiny_data), "--max-frames", "2"],
+            "sweep": ["sweep", ck, "--data", str(tiny_data), "--kind", "delay", "--max-frames", "2"],
+            "bandwidth": ["bandwidth", ck, "--data", str(tiny_data), "--max-frames", "2"]}[cmd]
+    rc = main(["-q", *args, "--out", str(f)])
     err = capsys.readouterr().err
-    assert rc == 2 and "afile" in err and f.read_text() == "mine"
+    assert rc == 2 and "afile" in err and err.count("\n") == 1 and f.read_text() == "mine"
 
 
 def test_full_disk_while_writing_results_keeps_the_old_file(tmp_path, monkeypatch):

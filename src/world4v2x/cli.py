@@ -356,7 +356,11 @@ def main(argv=None) -> int:
     except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, KeyError, ValueError, OSError) as exc:
         if args.verbose:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        if isinstance(exc, (FileExistsError, NotADirectoryError)) and exc.filename:
+            # mkdir of an output folder over a file (e.g. --out pointing at a file)
+            print(f"error: {exc.filename}: is a file, a folder was expected (--out names a folder)", file=sys.stderr)
+        else:
+            print(f"error: {exc}", file=sys.stderr)
         return 2
 
 
