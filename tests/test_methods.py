@@ -316,3 +316,22 @@ def test_api_arrays_of_an_early_fusion_model_are_merged(tiny_data, tmp_path):
                             scene=scn.name)
     assert det.last_output.messages[0][0].kind == "points"
     torch.testing.assert_close(torch.as_tensor(got[0]), torch.as_tensor(want[0]))
+
+
+def test_new_fusion_branches_start_silent():
+    """Where2comm's multi-scale merge starts as the single-scale attention fusion and Select2Col's
+    history starts silent, so that a warm start keeps what the encoder and head learned."""
+    from world4v2x.models.baselines.attfuse import AttentionFusion
+    from world4v2x.models.baselines.select2col import Select2ColFusion
+    from world4v2x.models.baselines.where2comm import MultiScaleAttentionFusion
+
+    torch.manual_seed(0)
+    x = torch.randn(3, 8, 8, 12).abs()
+    valid = torch.ones(3, 1, 8, 12, dtype=torch.bool)
+    rl = torch.tensor([3])
+    ref = AttentionFusion(channels=8)(x, valid, rl)
+    torch.testing.assert_close(MultiScaleAttentionFusion(channels=8)(x, valid, rl), ref)
+    s2c = Select2ColFusion(channels=8, history_frames=2)
+    ctx = FusionContext(torch.zeros(3), torch.zeros(3, dtype=torch.bool), torch.zeros(3),
+                        [torch.randn(1, 8, 8, 12), torch.randn(1, 8, 8, 12)], torch.ones(1, 2, dtype=torch.bool))
+    torch.testing.assert_close(s2c(x, valid, rl, ctx=ctx), ref * torch.sigmoid(torch.tensor(6.0)), rtol=1e-3, atol=1e-3)

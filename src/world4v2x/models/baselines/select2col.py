@@ -25,7 +25,7 @@ import torch.nn as nn
 from ...interfaces import Message, feature_message
 from ..comm import CommContext, CommResult, ConfidenceMap, register_comm, select_cells
 from ..fusion import FusionContext, register_fusion
-from .where2comm import MultiScaleAttentionFusion
+from .where2comm import MultiScaleAttentionFusion, identity_merge
 
 
 @register_comm("select2col")
@@ -74,6 +74,10 @@ class ChannelAttention(nn.Module):
         super().__init__()
         mid = max(1, channels // reduction)
         self.mlp = nn.Sequential(nn.Conv2d(channels, mid, 1), nn.ReLU(), nn.Conv2d(mid, channels, 1))
+        # starts open (about sigmoid(2 x 3) = 0.998 on every channel) rather than halving every
+        # feature; tiny (not zero) weights so that the first layer learns from the first step
+        nn.init.normal_(self.mlp[2].weight, std=1e-4)
+        nn.init.constant_(self.mlp[2].bias, 3.0)
 
     def forward(self, x):
         a = self.mlp(x.mean(dim=(2, 3), keepdim=True)) + self.mlp(x.amax(dim=(2, 3), keepdim=True))
@@ -92,6 +96,7 @@ class Select2ColFusion(nn.Module):
         total = channels * (1 + self.history_frames)
         self.short_term = ChannelAttention(total)
         self.merge = nn.Conv2d(total, channels, 1)
+        identity_merge(self.merge, channels)  # starts as the current-frame fusion, the history silent
 
     def forward(self, x, valid, record_len, ctx: FusionContext):
         fused = self.current(x, valid, record_len)

@@ -27,6 +27,16 @@ class Where2commComm(ConfidenceSelectComm):
     """Where2comm's selection: the confidence map itself is not sent."""
 
 
+def identity_merge(conv: nn.Conv2d, channels: int) -> None:
+    """A 1x1 merge conv over concatenated maps initialised to pass the first ``channels`` input
+    channels through unchanged and to ignore the rest (zero bias): the new branches start silent."""
+    with torch.no_grad():
+        conv.weight.zero_()
+        conv.weight[:, :channels, 0, 0] = torch.eye(channels)
+        if conv.bias is not None:
+            conv.bias.zero_()
+
+
 @register_fusion("where2comm")
 class MultiScaleAttentionFusion(nn.Module):
     CONFIG_KEYS = ("scales",)
@@ -36,6 +46,9 @@ class MultiScaleAttentionFusion(nn.Module):
         self.scales = [int(s) for s in scales]
         self.scale = channels**-0.5
         self.merge = nn.Conv2d(channels * len(self.scales), channels, 1)
+        # starts as the single-scale attention fusion (identity on the first scale's channels,
+        # zero on the others), so a warm start keeps what the encoder and head already learned
+        identity_merge(self.merge, channels)
 
     def forward(self, x, valid, record_len):
         h, w = x.shape[-2:]
