@@ -164,6 +164,7 @@ class _VisCollector:
 # checkpoints are checkpoints/demo/<name>.pt.
 DEMO_ROWS = {
     "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
+    "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^ (experiment)"),
     "no_som": ("demo_no_som", "Model 1: no SOM"),
     "no_tce": ("demo_no_tce", "Model 2: no TCE"),
     "framewise": ("demo_framewise", "Model 3: SOM + max fusion (frame-wise)"),
