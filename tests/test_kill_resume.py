@@ -44,7 +44,8 @@ HARNESS = textwrap.dedent('''
 
 
 def _start(harness, marker, args):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    # the same thread count as the uninterrupted in-process run: reductions then add up in the same order
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
     return subprocess.Popen([sys.executable, str(harness), str(marker), "-q", *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
