@@ -126,7 +126,7 @@ def test_late_fusion_of_one_agent_equals_single(tiny_data):
 
 def test_late_fusion_moves_boxes_into_the_ego_frame(tiny_data):
     """A collaborator's boxes arrive moved by T(j -> ego): 5 m ahead of the ego, rotated 90 deg."""
-    from world4v2x.models.world_model import transform_boxes_torch
+    from world4v2x.geometry import transform_boxes_torch
 
     t = torch.eye(4)
     t[:2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]])

@@ -14,7 +14,7 @@ import torch
 
 from ..config import Config, WildConfig
 from ..interfaces import CoopBatch, split_by_agent  # noqa: F401  (the contract, re-exported)
-from ..geometry import pairwise_transforms
+from ..geometry import pairwise_transforms, transform_points
 from .dataset import PURPOSE_VOXEL, CoopDataset, Sample, draw_rng
 from .voxelize import voxelize
 
@@ -78,11 +78,7 @@ def merge_in_ego_frame(points: list, poses: np.ndarray) -> tuple[np.ndarray, int
     first) -> the union cloud in the ego frame and the number of points the others sent."""
     to_ego = pairwise_transforms(np.asarray(poses, np.float64))[:, 0]  # (L, 4, 4) agent j -> ego
     clouds = [np.asarray(points[0], np.float32)]
-    for p, t in zip(points[1:], to_ego[1:]):
-        p = np.asarray(p, np.float32)
-        moved = p.copy()
-        moved[:, :3] = (p[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
-        clouds.append(moved)
+    clouds += [transform_points(np.asarray(p, np.float32), t) for p, t in zip(points[1:], to_ego[1:])]
     return np.concatenate(clouds), int(sum(len(c) for c in clouds[1:]))
 
 

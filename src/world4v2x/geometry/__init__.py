@@ -7,6 +7,7 @@ from .boxes import (
     corners_in_range,
     corners_to_boxes,
     transform_boxes,
+    transform_boxes_torch,
     vehicle_corners_world,
     vehicles_to_boxes,
 )
@@ -31,6 +32,7 @@ __all__ = [
     "pose_to_matrix",
     "relative_transform",
     "transform_boxes",
+    "transform_boxes_torch",
     "transform_points",
     "vehicle_corners_world",
     "vehicles_to_boxes",

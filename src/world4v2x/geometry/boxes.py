@@ -9,6 +9,7 @@ this is the same sense as CARLA's yaw). Corner order of ``boxes_to_corners``: th
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from .transforms import invert_rigid, pose_to_matrix
 
@@ -105,3 +106,11 @@ def transform_boxes(boxes: np.ndarray, t: np.ndarray) -> np.ndarray:
     c = boxes_to_corners(boxes)
     c = c @ t[:3, :3].T + t[:3, 3]
     return corners_to_boxes(c)
+
+
+def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(K, 7) boxes moved by a rigid (4, 4) transform whose rotation is a yaw (the BEV warp's
+    convention): centres rotated and translated, yaw increased by the transform's yaw."""
+    centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
+    yaw = boxes[:, 6] + torch.atan2(t[1, 0], t[0, 0])
+    return torch.cat([centre, boxes[:, 3:6], yaw[:, None]], dim=1)

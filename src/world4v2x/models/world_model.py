@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 
 from ..config import Config
+from ..geometry.boxes import transform_boxes_torch
 from ..geometry.warp import warp_bev, warp_with_validity
 from ..interfaces import CoopBatch, Message, split_by_agent
 from ..precision import autocast, full_precision, use_bf16
@@ -442,10 +443,3 @@ def ego_only(batch: CoopBatch) -> CoopBatch:
               agent_ids=[ids[:1] for ids in batch.agent_ids])
     return CoopBatch(**kw)
 
-
-def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(K, 7) boxes moved by a rigid (4, 4) transform whose rotation is a yaw (the BEV warp's
-    convention): centres rotated and translated, yaw increased by the transform's yaw."""
-    centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
-    yaw = boxes[:, 6] + torch.atan2(t[1, 0], t[0, 0])
-    return torch.cat([centre, boxes[:, 3:6], yaw[:, None]], dim=1)
