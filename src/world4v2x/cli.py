@@ -158,8 +158,6 @@ def _cmd_sweep(a) -> int:
 
 def _cmd_table(a) -> int:
     """Table 1 from separately evaluated results.json files: ``name=RESULTS`` pairs."""
-    import json
-
     from .eval import method_table
     from .eval.bootstrap import paired_bootstrap
 
@@ -169,15 +167,12 @@ def _cmd_table(a) -> int:
         if not sep or not name or not path:
             print(f"error: table: '{item}' must look like NAME=RESULTS.json", file=sys.stderr)
             return 2
-        p = Path(path)
-        p = p / "results.json" if p.is_dir() else p
-        try:
-            r = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            print(f"error: {p}: cannot read results ({exc})", file=sys.stderr)
+        r, err = _read_results(path)
+        if err:
+            print(err, file=sys.stderr)
             return 2
         if not all(isinstance(r.get(s), dict) and "ap" in r[s] for s in ("sync", "async")):
-            print(f"error: {p}: results need both settings (eval --setting both)", file=sys.stderr)
+            print(f"error: {path}: results need both settings (eval --setting both)", file=sys.stderr)
             return 2
         rows[name] = r
     out = [method_table(rows, "global"), method_table(rows, "local")]
