@@ -4,6 +4,9 @@
     python benchmarks/train_speed.py --config demo --precisions fp32 bf16 --steps 20 --device cuda
     python benchmarks/train_speed.py --baseline-src /tmp/old/src   # also time another checkout, fp32
 
+``--profile FILE`` runs one variant (the first precision) under ``torch.profiler`` instead and
+writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes.
+
 ``--repeats`` runs every variant that many times, interleaved, and keeps each one's fastest run
 (a shared CPU's speed drifts between runs; interleaving keeps the comparison fair).
 
@@ -28,7 +31,7 @@ from _common import write_json  # noqa: E402
 
 
 def child(config: str, data: str, precision: str, steps: int, warmup: int, threads: int, device: str,
-          overrides: list[str]) -> dict:
+          overrides: list[str], profile: str | None = None) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -62,7 +65,15 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
                                          num_workers=cfg.train.num_workers)
     times, t_load, t_prev = [], [], time.perf_counter()
     model.train()
+    prof = None
+    if profile:
+        from torch.profiler import ProfilerActivity, profile as torch_profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+        prof = torch_profile(activities=acts, record_shapes=False)
     for i, clip in enumerate(loader):
+        if prof is not None and i == warmup:  # the timed steps only
+            prof.start()
         t_got = time.perf_counter()
         clip = [x.to(dev) for x in clip]
         terms = obj(clip)
@@ -76,6 +87,11 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
             times.append(t_end - t_prev)
             t_load.append(t_got - t_prev)
         t_prev = t_end
+    if prof is not None:
+        prof.stop()
+        table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=40)
+        Path(profile).parent.mkdir(parents=True, exist_ok=True)
+        Path(profile).write_text(f"{config} {precision} {steps} steps (+{warmup} warm-up), {threads} threads\n{table}\n")
     n = len(times)
     sec = sum(times) / max(n, 1)
     return {"precision": precision, "resolved": describe(precision, dev) if describe else "fp32", "device": str(dev), "steps_timed": n,
@@ -100,11 +116,13 @@ def main() -> None:
     ap.add_argument("--baseline-data", default=None,
                     help="the dataset for the baseline (default --data): a copy prepared by the baseline's own code, "
                          "whose cache format may differ (so that neither side reads uncached sources)")
+    ap.add_argument("--profile", default=None, help="write a torch.profiler operator table of the first precision here (no timing table)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()
-    if a.child:
-        print(json.dumps(child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides)))
+    if a.child or a.profile:
+        r = child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides, a.profile)
+        print(json.dumps(r) if a.child else f"{r['s_per_step']:.3f} s/step under the profiler; table in {a.profile}")
         return
     variants = [(f"baseline {a.baseline_src}", "fp32", a.baseline_src)] if a.baseline_src else []
     variants += [(p, p, None) for p in a.precisions]

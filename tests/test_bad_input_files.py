@@ -228,3 +228,4 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev}"]) == 0
     out = capsys.readouterr().out
     assert "mean of 2 seeds" in out and "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
+    assert "| flip rate % (lower is steadier) | - |" in out  # eval now writes per-scenario stability counts

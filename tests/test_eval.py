@@ -122,6 +122,32 @@ def test_temporal_stability_scripted():
     r = temporal_stability(seq)
     assert r["pairs"] == 3 and r["flips"] == 2
     assert r["flip_rate"] == pytest.approx(2 / 3) and r["centre_jitter_m"] == pytest.approx(0.2)
+    assert r["per_scenario"] == {"a": {"flips": 2, "pairs": 3}, "b": {"flips": 0, "pairs": 0}}
+
+
+def test_flip_rate_bootstrap():
+    from world4v2x.eval.bootstrap import flip_bootstrap
+
+    def res(counts):
+        r = _results({n: ([0.9], [True], 1) for n in counts})
+        r["stability"] = {"per_scenario": {n: {"flips": f, "pairs": p} for n, (f, p) in counts.items()}}
+        return r
+
+    steady = res({f"s{i}": (1, 20) for i in range(6)})  # 5 % flips in every scenario
+    shaky = res({f"s{i}": (4, 20) for i in range(6)})  # 20 %
+    v = flip_bootstrap([(steady, shaky)], n_boot=300)
+    assert v["a"] == pytest.approx(5.0) and v["b"] == pytest.approx(20.0) and v["diff"] == pytest.approx(-15.0)
+    assert v["high"] < 0 and v["excludes_zero"]  # every replicate is -15: the interval is the point
+    same = flip_bootstrap([(shaky, shaky)], n_boot=300)
+    assert same["low"] == same["high"] == 0 and not same["excludes_zero"]
+    # the rate of a replicate is its flips over its pairs (pairs weight the scenarios)
+    mixed = res({"s0": (10, 10), "s1": (0, 90)})
+    w = flip_bootstrap([(mixed, res({"s0": (0, 10), "s1": (0, 90)}))], n_boot=50)
+    assert w["a"] == pytest.approx(10.0)
+    # results written before the per-scenario counts: no flip comparison, no error
+    old = _results({"s0": ([0.9], [True], 1)})
+    old["stability"] = {"flip_rate": 0.1}
+    assert flip_bootstrap([(old, old)]) is None
 
 
 def test_communication_volume():

@@ -116,7 +116,7 @@ def _read_results(path: str):
 
 
 def _cmd_compare(a) -> int:
-    from .eval.bootstrap import compare_table, pooled_bootstrap
+    from .eval.bootstrap import compare_table, flip_bootstrap, pooled_bootstrap
 
     # A and B may each be a comma-separated list: the same methods' results of several training
     # seeds, paired in order (the statistic is then the seed mean of A - B)
@@ -138,7 +138,9 @@ def _cmd_compare(a) -> int:
         return 2
     out = {}
     for setting in settings:
-        cmp = pooled_bootstrap([(ra[setting], rb[setting]) for ra, rb in zip(*res)], n_boot=a.n_boot, seed=a.seed)
+        pairs = [(ra[setting], rb[setting]) for ra, rb in zip(*res)]
+        cmp = pooled_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
+        cmp["flip_rate"] = flip_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         out[setting] = cmp
         label = (lambda x: x if len(lists[0]) == 1 else f"mean of {len(lists[0])} seeds: {x}")  # noqa: E731
         print(compare_table(cmp, setting, label(a.results_a), label(a.results_b)) + "\n")

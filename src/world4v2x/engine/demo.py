@@ -168,6 +168,7 @@ DEMO_ROWS = {
     "no_som": ("demo_no_som", "Model 1: no SOM"),
     "no_tce": ("demo_no_tce", "Model 2: no TCE"),
     "framewise": ("demo_framewise", "Model 3: SOM + max fusion (frame-wise)"),
+    "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control of the experiment)"),
     "maxfuse": ("demo_maxfuse", "max fusion, no SOM (F-Cooper-style)"),
     "single": ("demo_single", "single agent (no communication)"),
 }

@@ -71,6 +71,41 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     return out
 
 
+def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict | None:
+    """The temporal flip rate (``eval.stability``) of A minus B with the same scenario resampling as
+    ``pooled_bootstrap`` (one multiset of scenarios per replicate for every seed; a replicate's
+    flip rate is its flips over its pairs). Flip rates in %, lower is steadier. None when a result
+    has no per-scenario stability counts (written before they existed)."""
+    if not pairs or any("per_scenario" not in r.get("stability", {}) for pr in pairs for r in pr):
+        return None
+    for res_a, res_b in pairs:
+        _check_pair(res_a, res_b)
+        if set(res_a["stability"]["per_scenario"]) != set(res_b["stability"]["per_scenario"]):
+            raise CompareError("the two results' stability counts cover different scenarios: same split needed")
+    names = sorted(pairs[0][0]["stability"]["per_scenario"])
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
+
+    def counts(r):
+        per = r["stability"]["per_scenario"]
+        return (np.array([per[n]["flips"] for n in names], dtype=np.float64),
+                np.array([per[n]["pairs"] for n in names], dtype=np.float64))
+
+    cs = [(counts(a), counts(b)) for a, b in pairs]
+
+    def rate(c, idx):
+        f, p = c[0][idx].sum(), c[1][idx].sum()
+        return f / p if p > 0 else 0.0
+
+    full = np.arange(len(names))
+    a = np.array([rate(ca, full) for ca, _ in cs])
+    b = np.array([rate(cb, full) for _, cb in cs])
+    d = np.array([np.mean([rate(ca, idx) - rate(cb, idx) for ca, cb in cs]) for idx in draws])
+    lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(), "low": 100 * lo, "high": 100 * hi,
+            "excludes_zero": bool(lo > 0 or hi < 0), "per_seed": [100 * v for v in (a - b)], "scenarios": len(names)}
+
+
 def _check_pair(res_a: dict, res_b: dict) -> None:
     for name, r in (("A", res_a), ("B", res_b)):
         if "per_scenario" not in r:
@@ -86,7 +121,7 @@ def _check_pair(res_a: dict, res_b: dict) -> None:
 
 
 def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
-    """Markdown table of one setting's comparison."""
+    """Markdown table of one setting's comparison (with the flip-rate row when ``cmp["flip_rate"]``)."""
     lines = [f"**{setting}**: A = {label_a}, B = {label_b}; {cmp['scenarios']} scenarios, {cmp['n_boot']} paired "
              f"bootstrap replicates, {int(100 * cmp['level'])} % interval of A - B (AP %)", "",
              "| IoU | order | A | B | A - B | interval | excludes 0 |", "|---|---|---|---|---|---|---|"]
@@ -94,4 +129,8 @@ def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
         for order, v in orders.items():
             lines.append(f"| {t} | {order} | {v['a']:.2f} | {v['b']:.2f} | {v['diff']:+.2f} | "
                          f"[{v['low']:+.2f}, {v['high']:+.2f}] | {'yes' if v['excludes_zero'] else 'no'} |")
+    f = cmp.get("flip_rate")
+    if f:
+        lines.append(f"| flip rate % (lower is steadier) | - | {f['a']:.2f} | {f['b']:.2f} | {f['diff']:+.2f} | "
+                     f"[{f['low']:+.2f}, {f['high']:+.2f}] | {'yes' if f['excludes_zero'] else 'no'} |")
     return "\n".join(lines)

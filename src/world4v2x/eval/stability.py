@@ -21,8 +21,10 @@ def _matches(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thr: float) -
 
 def temporal_stability(frames, iou_threshold: float = 0.5) -> dict:
     """``frames``: dicts with ``scenario``, ``frame``, ``pred_boxes``, ``pred_scores``, ``gt_boxes``,
-    ``gt_ids`` in streaming order. Returns flip rate, jitter and the counts behind them."""
+    ``gt_ids`` in streaming order. Returns flip rate, jitter and the counts behind them, overall
+    and per scenario (``per_scenario``: name -> flips, pairs; what ``compare`` resamples)."""
     last: dict = {}  # scenario -> (frame, {gt id: centre offset or None})
+    per: dict = {}  # scenario -> [flips, pairs]
     flips = pairs = 0
     jit, jit_n = 0.0, 0
     for f in frames:
@@ -35,13 +37,16 @@ def temporal_stability(frames, iou_threshold: float = 0.5) -> dict:
         for j, gid in enumerate(ids.tolist()):
             state[gid] = (pred[m[j], :2] - gt[j, :2]) if j in m else None
         prev = last.get(f["scenario"])
+        counts = per.setdefault(str(f["scenario"]), [0, 0])
         if prev is not None and prev[0] == f["frame"] - 1:
             for gid, off in state.items():
                 if gid in prev[1]:
                     pairs += 1
+                    counts[1] += 1
                     p_off = prev[1][gid]
                     if (off is None) != (p_off is None):
                         flips += 1
+                        counts[0] += 1
                     elif off is not None:
                         jit += float(np.hypot(*(off - p_off)))
                         jit_n += 1
@@ -53,4 +58,5 @@ def temporal_stability(frames, iou_threshold: float = 0.5) -> dict:
         "flips": flips,
         "matched_pairs": jit_n,
         "iou_threshold": iou_threshold,
+        "per_scenario": {k: {"flips": v[0], "pairs": v[1]} for k, v in per.items()},
     }
