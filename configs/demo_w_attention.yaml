@@ -1,6 +1,7 @@
 # Experiment (issue 9): World4V2X with AttFuse's per-cell attention aggregation of X^ instead of the
-# paper's max pooling; SOM, TCE and CDR as in demo.yaml. Best on the validation split so far
-# (docs/experiments.md); not yet the shipped Model 0 (its Table 2 rows and seeds are not trained).
+# paper's max pooling; SOM, TCE and CDR as in demo.yaml. Best World4V2X on the validation split; on
+# the test split (3 seeds) level with its control `demo_framewise_attention`: the gain over Model 3
+# is the aggregation's (docs/experiments.md). An experiment row, not the shipped Model 0.
 base: demo.yaml
 name: world4v2x-attention-demo
 model:
