@@ -52,23 +52,31 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
         if sorted(res_a["per_scenario"]) != names:
             raise CompareError("the seeds' results cover different scenarios: the same split is needed for every seed")
     thr = pairs[0][0].get("thresholds") or list(pairs[0][0]["ap"])
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
-    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    draws = _draws(len(names), n_boot, seed)
     out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "seeds": len(pairs), "ap": {}}
-    full = np.arange(len(names))
     for k, t in enumerate(thr):
         recs = [(_records(a["per_scenario"], names, k), _records(b["per_scenario"], names, k)) for a, b in pairs]
-        out["ap"][t] = {}
-        for order in ("global", "local"):
-            a = np.array([_ap(ra, full, order) for ra, _ in recs])
-            b = np.array([_ap(rb, full, order) for _, rb in recs])
-            d = np.array([np.mean([_ap(ra, idx, order) - _ap(rb, idx, order) for ra, rb in recs]) for idx in draws])
-            lo, hi = np.percentile(d, [lo_q, hi_q])
-            out["ap"][t][order] = {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(),
-                                   "low": 100 * lo, "high": 100 * hi, "excludes_zero": bool(lo > 0 or hi < 0),
-                                   "per_seed": [100 * v for v in (a - b)]}
+        out["ap"][t] = {order: _pooled_interval(recs, lambda r, idx, o=order: _ap(r, idx, o), draws, level)
+                        for order in ("global", "local")}
     return out
+
+
+def _draws(n: int, n_boot: int, seed: int) -> np.ndarray:
+    """(n_boot, n) scenario indices: one multiset of the n scenarios per replicate."""
+    return np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+
+
+def _pooled_interval(recs: list, stat, draws: np.ndarray, level: float) -> dict:
+    """``recs``: per seed (A's records, B's records); ``stat(records, scenario indices)`` a fraction.
+    The seed-mean of A - B on the split and its ``level`` interval over ``draws`` (each replicate
+    applied to every seed), in %."""
+    full = np.arange(draws.shape[1])
+    a = np.array([stat(ra, full) for ra, _ in recs])
+    b = np.array([stat(rb, full) for _, rb in recs])
+    d = np.array([np.mean([stat(ra, idx) - stat(rb, idx) for ra, rb in recs]) for idx in draws])
+    lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(), "low": 100 * lo, "high": 100 * hi,
+            "excludes_zero": bool(lo > 0 or hi < 0), "per_seed": [100 * v for v in (a - b)]}
 
 
 def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict | None:
@@ -83,27 +91,18 @@ def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float 
         if set(res_a["stability"]["per_scenario"]) != set(res_b["stability"]["per_scenario"]):
             raise CompareError("the two results' stability counts cover different scenarios: same split needed")
     names = sorted(pairs[0][0]["stability"]["per_scenario"])
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(names), size=(n_boot, len(names)))
 
     def counts(r):
         per = r["stability"]["per_scenario"]
         return (np.array([per[n]["flips"] for n in names], dtype=np.float64),
                 np.array([per[n]["pairs"] for n in names], dtype=np.float64))
 
-    cs = [(counts(a), counts(b)) for a, b in pairs]
-
     def rate(c, idx):
         f, p = c[0][idx].sum(), c[1][idx].sum()
         return f / p if p > 0 else 0.0
 
-    full = np.arange(len(names))
-    a = np.array([rate(ca, full) for ca, _ in cs])
-    b = np.array([rate(cb, full) for _, cb in cs])
-    d = np.array([np.mean([rate(ca, idx) - rate(cb, idx) for ca, cb in cs]) for idx in draws])
-    lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
-    return {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(), "low": 100 * lo, "high": 100 * hi,
-            "excludes_zero": bool(lo > 0 or hi < 0), "per_seed": [100 * v for v in (a - b)], "scenarios": len(names)}
+    recs = [(counts(a), counts(b)) for a, b in pairs]
+    return _pooled_interval(recs, rate, _draws(len(names), n_boot, seed), level) | {"scenarios": len(names)}
 
 
 def _check_pair(res_a: dict, res_b: dict) -> None:
