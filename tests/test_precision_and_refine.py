@@ -94,8 +94,49 @@ def test_pillar_net_scatter_equals_the_padded_formula():
                           torch.full((n,), -1.0)], 1)[:, None]
     feats = torch.cat([pts, xyz - mean, xyz - centre], -1) * mask
     ref = (torch.relu(vfe.norm(vfe.linear(feats).reshape(n * t, -1)).reshape(n, t, -1)) * mask).max(1).values
+    # inference runs the folded form (BN in the linear layer, per-pillar terms out of the max)
     torch.testing.assert_close(vfe(pts, counts, coords), ref, atol=1e-5, rtol=1e-5)
     assert bool((vfe(pts, counts, coords)[counts == 0] == 0).all())  # an empty pillar stays 0
+    # ... and under a bf16 autocast within bf16's rounding of the centre-relative product (these
+    # random points lie metres outside their pillars, so that product is large; see the next test)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        torch.testing.assert_close(vfe(pts, counts, coords).float(), ref, atol=0.15, rtol=0.05)
+    # training: the per-point form, BatchNorm with the statistics of the real points
+    vfe.train()
+    real = mask[..., 0].bool()
+    z = vfe.linear(feats)[real]
+    zn = (z - z.mean(0)) / torch.sqrt(z.var(0, unbiased=False) + vfe.norm.eps) * vfe.norm.weight + vfe.norm.bias
+    dense = torch.zeros(n, t, zn.shape[1])
+    dense[real] = torch.relu(zn)
+    torch.testing.assert_close(vfe(pts, counts, coords), dense.max(1).values, atol=1e-4, rtol=1e-4)
+
+
+def test_folded_pillar_net_is_exact_at_opv2v_coordinates():
+    # far from the origin the folded terms (A p, V) are ~100x the result: fp32 must still resolve it
+    torch.manual_seed(1)
+    vfe = PillarVFE(out_channels=32, voxel_size=(0.4, 0.4, 4.0), lidar_range=(-140.8, -40.0, -3.0, 140.8, 40.0, 1.0))
+    vfe.norm.running_mean.data.normal_()
+    vfe.norm.running_var.data.uniform_(0.5, 2.0)
+    n, t = 200, 8
+    coords = torch.stack([torch.zeros(n, dtype=torch.long), torch.randint(0, 200, (n,)), torch.randint(0, 704, (n,))], 1)
+    counts = torch.randint(1, t + 1, (n,))
+    centre = torch.stack([(coords[:, 2] + 0.5) * 0.4 - 140.8, (coords[:, 1] + 0.5) * 0.4 - 40.0, torch.full((n,), -1.0)], 1)
+    pts = torch.cat([centre[:, None] + (torch.rand(n, t, 3) - 0.5) * torch.tensor([0.4, 0.4, 3.0]), torch.rand(n, t, 1)], -1)
+    pts[torch.arange(t)[None] >= counts[:, None]] = 0
+    vfe.train()  # the per-point form, evaluated with running statistics by hand
+    valid = torch.arange(t)[None] < counts[:, None]
+    with torch.no_grad():
+        pillar, slot = valid.nonzero(as_tuple=True)
+        xyz = pts[pillar, slot][:, :3]
+        mean = (pts[..., :3] * valid[..., None]).sum(1) / counts[:, None].float()
+        f = torch.cat([pts[pillar, slot], xyz - mean[pillar], xyz - centre[pillar]], -1)
+        y = torch.relu(torch.nn.functional.batch_norm(vfe.linear(f), vfe.norm.running_mean, vfe.norm.running_var,
+                                                      vfe.norm.weight, vfe.norm.bias, False, 0.0, vfe.norm.eps))
+        ref = torch.zeros(n, y.shape[1]).scatter_reduce(0, pillar[:, None].expand_as(y), y, "amax")
+        vfe.eval()
+        torch.testing.assert_close(vfe(pts, counts, coords), ref, atol=1e-4, rtol=1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # far out, bf16 keeps its relative precision
+            torch.testing.assert_close(vfe(pts, counts, coords), ref, atol=0.02, rtol=0.01)
 
 
 def test_unet_denoiser_shapes_and_zero_start():

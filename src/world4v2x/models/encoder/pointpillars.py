@@ -45,8 +45,6 @@ class PillarVFE(nn.Module):
         p, t, _ = points.shape
         valid = torch.arange(t, device=points.device)[None, :] < counts[:, None]  # (P, T)
         pillar, slot = valid.nonzero(as_tuple=True)  # real points, pillar-major order
-        pts = points[pillar, slot]  # (N, 4)
-        xyz = pts[:, :3]
         mean = points[..., :3].masked_fill(~valid[..., None], 0).sum(1) / counts.clamp(min=1).to(points.dtype)[:, None]
         centre = torch.stack(
             [
@@ -56,11 +54,43 @@ class PillarVFE(nn.Module):
             ],
             dim=1,
         )
+        if not self.training:
+            return self._pillars_folded(points, pillar, slot, mean, centre, p)
+        pts = points[pillar, slot]  # (N, 4)
+        xyz = pts[:, :3]
         feats = torch.cat([pts, xyz - mean[pillar], xyz - centre[pillar]], dim=-1)  # (N, 10)
-        x = torch.relu(self.norm(self.linear(feats)))  # (N, C), >= 0
-        # max over each pillar's points; an empty pillar (count 0) stays 0, as with zero padding
+        x = self.norm(self.linear(feats))  # (N, C)
+        # max over each pillar's points into a zero canvas: max(0, max z) = max relu(z), so the
+        # ReLU is the zero start itself; an empty pillar (count 0) stays 0, as with zero padding
         out = x.new_zeros((p, x.shape[1]))
         return out.scatter_reduce(0, pillar[:, None].expand_as(x), x, "amax", include_self=True)
+
+    def _pillars_folded(self, points, pillar, slot, mean, centre, p):
+        """Inference: the same function with BatchNorm's running statistics folded into the linear
+        layer and the per-pillar terms moved out of the max (exact algebra).
+
+        A point is its pillar's centre c plus q (and intensity i); with W = [Wp | Wm | Wc] over
+        (x, y, z, i | offsets to the pillar mean | offsets to c), W f = A [q, i] + K with
+        A = Wp + [Wm + Wc | 0] and the per-pillar K = Wp_xyz c - Wm (mean - c). BatchNorm's scale s and
+        shift b fold in, and K is constant within a pillar, so the max over its points is
+        max(s A [q, i]) + s K + b, then the ReLU: no per-point BatchNorm, ReLU or 10-feature gathers.
+        The per-point product runs on q, within half a pillar of 0 (bf16 resolves it under
+        autocast); the large per-pillar terms are fp32 and added after the max."""
+        rel = points.clone()
+        rel[..., :3] -= centre[:, None]
+        with torch.autocast(device_type=points.device.type, enabled=False):
+            w = self.linear.weight.float()  # (C, 10)
+            bn = self.norm
+            s = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
+            b = bn.bias.float() - bn.running_mean.float() * s
+            a = w[:, :4].clone()
+            a[:, :3] += w[:, 4:7] + w[:, 7:10]
+            k = centre.float() @ w[:, :3].T - (mean - centre).float() @ w[:, 4:7].T  # (P, C)
+            shift = k * s + b
+        z = torch.nn.functional.linear(rel[pillar, slot], a * s[:, None])  # (N, C): bf16 under autocast
+        top = z.new_full((p, z.shape[1]), float("-inf"))
+        top = top.scatter_reduce(0, pillar[:, None].expand_as(z), z, "amax", include_self=False)
+        return torch.relu(top.float() + shift)  # an empty pillar: relu(-inf) = 0
 
 
 def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int,
