@@ -112,7 +112,7 @@ def test_pillar_net_scatter_equals_the_padded_formula():
 
 
 def test_folded_pillar_net_is_exact_at_opv2v_coordinates():
-    # far from the origin the folded terms (A p, V) are ~100x the result: fp32 must still resolve it
+    # far from the origin the per-pillar term K (Wp_xyz c) is ~100x the result: it must stay exact
     torch.manual_seed(1)
     vfe = PillarVFE(out_channels=32, voxel_size=(0.4, 0.4, 4.0), lidar_range=(-140.8, -40.0, -3.0, 140.8, 40.0, 1.0))
     vfe.norm.running_mean.data.normal_()
@@ -123,7 +123,7 @@ def test_folded_pillar_net_is_exact_at_opv2v_coordinates():
     centre = torch.stack([(coords[:, 2] + 0.5) * 0.4 - 140.8, (coords[:, 1] + 0.5) * 0.4 - 40.0, torch.full((n,), -1.0)], 1)
     pts = torch.cat([centre[:, None] + (torch.rand(n, t, 3) - 0.5) * torch.tensor([0.4, 0.4, 3.0]), torch.rand(n, t, 1)], -1)
     pts[torch.arange(t)[None] >= counts[:, None]] = 0
-    vfe.train()  # the per-point form, evaluated with running statistics by hand
+    # the reference: the per-point form with BatchNorm's running statistics, written out
     valid = torch.arange(t)[None] < counts[:, None]
     with torch.no_grad():
         pillar, slot = valid.nonzero(as_tuple=True)
