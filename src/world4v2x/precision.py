@@ -80,3 +80,14 @@ def autocast(enabled: bool, device: torch.device):
 def full_precision(device: torch.device):
     """An fp32 region inside an autocast one (the cast cache of the outer region is kept)."""
     return torch.autocast(device_type=device.type, enabled=False)
+
+
+def compute_dtype(t: torch.Tensor) -> torch.Tensor:
+    """``t`` in the dtype the enclosing autocast region computes in (unchanged outside one).
+
+    For a stage input that feeds several convolutions: autocast would cast it once per
+    convolution (its cast cache keeps weights only), this casts it once."""
+    dev = t.device.type
+    if t.is_floating_point() and torch.is_autocast_enabled(dev):
+        return t.to(torch.get_autocast_dtype(dev))
+    return t

@@ -258,20 +258,29 @@ class World4V2X(nn.Module):
         valid = torch.ones((rows, 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
         spatial = [k for k, v in (res.aux.items() if res is not None else ())
                    if torch.is_tensor(v) and v.dim() == 4 and v.shape[0] == rows]
-        if bool((~is_ego).any()):
-            others = ~is_ego
-            parts = [x[others], m[others]] + [res.aux[k][others].float() for k in spatial]
-            sizes = [p.shape[1] for p in parts]
+        starts = self._ego_rows(batch).tolist()
+        if rows > len(starts):  # some sample has other agents
+            # each sample's rows are [ego, others...]: the non-ego rows are taken as slices, warped
+            # as one stack and put back by one concatenation per map (no clone and no boolean-mask
+            # writes, which cost about 5 % of a training step; the same values)
+            def others(v):
+                return torch.cat([v[s + 1 : s + k] for s, k in zip(starts, n) if k > 1])
+
+            def merged(full, warped):
+                pieces, o = [], 0
+                for s, k in zip(starts, n):
+                    pieces += [full[s : s + 1], warped[o : o + k - 1]]
+                    o += k - 1
+                return torch.cat(pieces)
+
+            parts = [x, m] + [res.aux[k].float() for k in spatial]
             with fp32():
-                warped, ok = warp_with_validity(torch.cat(parts, dim=1), t[others], self.bev_range)
-            pieces = torch.split(warped, sizes, dim=1)
-            x, m = x.clone(), m.clone()
-            x[others], m[others] = pieces[0], pieces[1]
-            for k, piece in zip(spatial, pieces[2:]):
-                full = res.aux[k].float().clone()
-                full[others] = piece
-                res.aux[k] = full
-            valid[others] = ok
+                warped, ok = warp_with_validity(others(torch.cat(parts, dim=1)), others(t), self.bev_range)
+            pieces = torch.split(warped, [p.shape[1] for p in parts], dim=1)
+            x, m = merged(x, pieces[0]), merged(m, pieces[1])
+            for k, full, piece in zip(spatial, parts[2:], pieces[2:]):
+                res.aux[k] = merged(full, piece)
+            valid = merged(valid, ok)
         if self.comm.frame == "ego":
             ctx.valid = valid
             ctx.memory = state.memory if state is not None else None

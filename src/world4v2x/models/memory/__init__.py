@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from ...precision import compute_dtype
+
 
 class ConvGRUCell(nn.Module):
     """Spatial GRU: gates and candidate from 3x3 convolutions of [input, hidden]."""
@@ -41,7 +43,7 @@ class ConsistencyOperator(nn.Module):
         self.proj = nn.Conv2d(feat_channels, hidden_channels, 1)
 
     def forward(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor) -> torch.Tensor:
-        z = torch.cat([hidden, x_hat, recon], dim=1)
+        z = compute_dtype(torch.cat([hidden, x_hat, recon], dim=1))  # feeds two convolutions: cast once
         g = torch.sigmoid(self.gate(z))
         return g * self.body(z) + (1 - g) * self.proj(x_hat)
 
