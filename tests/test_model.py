@@ -221,6 +221,39 @@ def test_communication_warps_into_the_ego_frame(tiny_cfg, clip_steps):
     assert fused[0, 0, 5, 12] == pytest.approx(1.0, abs=1e-5) and fused[0, 1, 3, 3] == 7.0
 
 
+@pytest.mark.parametrize("record_len", [[1, 3], [3, 1], [2, 2], [1, 1]])
+def test_communication_equals_a_warp_of_each_agent_alone(tiny_cfg, clip_steps, record_len):
+    """Samples with and without other agents: every non-ego row is its own warp, every ego row is
+    left as it is (the stage warps the non-ego rows as one stack and puts them back in order)."""
+    from world4v2x.geometry.warp import warp_with_validity
+
+    model = build_model(tiny_cfg).eval()
+    b = clip_steps[0]
+    rl = torch.tensor(record_len)
+    rows = int(rl.sum())
+    h, w = tiny_cfg.bev_shape
+    g = torch.Generator().manual_seed(3)
+    x, m = torch.rand(rows, 3, h, w, generator=g), torch.rand(rows, 1, h, w, generator=g)
+    pair = torch.eye(4).repeat(2, 3, 3, 1, 1)
+    for s in range(2):
+        for j in range(1, 3):
+            yaw = 0.3 * (s + j)
+            pair[s, j, 0, :2, :2] = torch.tensor([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+            pair[s, j, 0, :2, 3] = torch.tensor([1.5 * j, -0.7 * s])
+    batch = dataclasses.replace(b, record_len=rl, pairwise_t=pair)
+    xw, mw, valid, _ = model.communicate(x, m, batch)
+    r = 0
+    for s, k in enumerate(record_len):
+        assert torch.equal(xw[r], x[r]) and torch.equal(mw[r], m[r]) and bool(valid[r].all())
+        for j in range(1, k):
+            ref, ok = warp_with_validity(torch.cat([x[r + j : r + j + 1], m[r + j : r + j + 1]], 1), pair[s, j, 0][None],
+                                         model.bev_range)
+            torch.testing.assert_close(xw[r + j], ref[0, :3], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(mw[r + j], ref[0, 3:], atol=1e-6, rtol=1e-6)
+            assert torch.equal(valid[r + j], ok[0])
+        r += k
+
+
 def test_inference_chunking_is_exact(tiny_cfg, clip_steps):
     model = build_model(tiny_cfg).eval()
     b = clip_steps[0]
