@@ -246,8 +246,9 @@ class World4V2X(nn.Module):
         per-agent ``aux`` maps are warped with x."""
         fp32 = fp32 or (lambda: full_precision(x.device))
         rows = x.shape[0]
+        ego_rows = self._ego_rows(batch)
         is_ego = torch.zeros(rows, dtype=torch.bool, device=x.device)
-        is_ego[self._ego_rows(batch)] = True
+        is_ego[ego_rows] = True
         ctx = CommContext(confidence=self.head.heatmap, batch=batch)
         res = None
         if self.comm.frame == "sender":
@@ -258,7 +259,7 @@ class World4V2X(nn.Module):
         valid = torch.ones((rows, 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
         spatial = [k for k, v in (res.aux.items() if res is not None else ())
                    if torch.is_tensor(v) and v.dim() == 4 and v.shape[0] == rows]
-        starts = self._ego_rows(batch).tolist()
+        starts = ego_rows.tolist()
         if rows > len(starts):  # some sample has other agents
             # each sample's rows are [ego, others...]: the non-ego rows are taken as slices, warped
             # as one stack and put back by one concatenation per map (no clone and no boolean-mask
