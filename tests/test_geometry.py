@@ -113,3 +113,19 @@ def test_warp_round_trip_and_shift():
     assert out[0, 0, 6, 3] == pytest.approx(1.0, abs=1e-5)  # (-0.5, 2.5)
     theta = bev_affine(torch.eye(4)[None], rng)
     torch.testing.assert_close(theta, torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]]))
+
+
+def test_warp_of_a_list_of_maps_equals_the_warp_of_their_stack():
+    """The list form samples every map on one grid: the same values as warping the channel stack."""
+    from world4v2x.geometry.warp import warp_with_validity
+
+    g = torch.Generator().manual_seed(1)
+    x, m = torch.rand(3, 5, 8, 16, generator=g), torch.rand(3, 1, 8, 16, generator=g)
+    t = torch.eye(4).repeat(3, 1, 1)
+    t[:, 0, 3] = torch.tensor([0.0, 2.5, -4.0])
+    t[1, :2, :2] = torch.tensor([[0.8, -0.6], [0.6, 0.8]])
+    rng = (-8.0, -4.0, 8.0, 4.0)
+    stacked, ok = warp_with_validity(torch.cat([x, m], 1), t, rng)
+    (wx, wm), ok2 = warp_with_validity([x, m], t, rng)
+    assert torch.equal(wx, stacked[:, :5]) and torch.equal(wm, stacked[:, 5:]) and torch.equal(ok, ok2)
+    assert not bool(ok[2].all()) and bool(ok[0].all())  # a 4 m shift leaves uncovered cells

@@ -241,16 +241,26 @@ def test_communication_equals_a_warp_of_each_agent_alone(tiny_cfg, clip_steps, r
             pair[s, j, 0, :2, :2] = torch.tensor([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
             pair[s, j, 0, :2, 3] = torch.tensor([1.5 * j, -0.7 * s])
     batch = dataclasses.replace(b, record_len=rl, pairwise_t=pair)
+    x.requires_grad_(True)
+    m.requires_grad_(True)
     xw, mw, valid, _ = model.communicate(x, m, batch)
+    wx, wm = torch.rand(xw.shape, generator=g), torch.rand(mw.shape, generator=g)
+    gx, gm = torch.autograd.grad((xw * wx).sum() + (mw * wm).sum(), (x, m))
+    x, m = x.detach(), m.detach()
     r = 0
     for s, k in enumerate(record_len):
         assert torch.equal(xw[r], x[r]) and torch.equal(mw[r], m[r]) and bool(valid[r].all())
+        assert torch.equal(gx[r], wx[r]) and torch.equal(gm[r], wm[r])  # an ego row's gradient is its own
         for j in range(1, k):
-            ref, ok = warp_with_validity(torch.cat([x[r + j : r + j + 1], m[r + j : r + j + 1]], 1), pair[s, j, 0][None],
-                                         model.bev_range)
+            one = torch.cat([x[r + j : r + j + 1], m[r + j : r + j + 1]], 1).requires_grad_(True)
+            ref, ok = warp_with_validity(one, pair[s, j, 0][None], model.bev_range)
             torch.testing.assert_close(xw[r + j], ref[0, :3], atol=1e-6, rtol=1e-6)
             torch.testing.assert_close(mw[r + j], ref[0, 3:], atol=1e-6, rtol=1e-6)
             assert torch.equal(valid[r + j], ok[0])
+            # the gradient reaching each sender's map is that of its own warp
+            (g_one,) = torch.autograd.grad((ref * torch.cat([wx[r + j], wm[r + j]])[None]).sum(), one)
+            torch.testing.assert_close(gx[r + j], g_one[0, :3], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(gm[r + j], g_one[0, 3:], atol=1e-6, rtol=1e-6)
         r += k
 
 

@@ -36,10 +36,15 @@ def warp_bev(x: torch.Tensor, t_src_to_dst: torch.Tensor, bev_range, mode: str =
     return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
 
 
-def warp_with_validity(x: torch.Tensor, t_src_to_dst: torch.Tensor, bev_range):
-    """Warps maps and returns ``(warped, valid)`` with valid (N, 1, H, W) bool: cells the source covers."""
-    theta = bev_affine(t_src_to_dst.to(x.dtype), bev_range)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    warped = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+def warp_with_validity(x, t_src_to_dst: torch.Tensor, bev_range):
+    """Warps maps and returns ``(warped, valid)`` with valid (N, 1, H, W) bool: cells the source covers.
+
+    ``x`` is one (N, C, H, W) stack, or a list of stacks of the same N, H and W (any C): each is
+    sampled on the same grid (no channel concatenation of the inputs, no split of the output) and
+    ``warped`` is then the list of the warped stacks."""
+    maps = list(x) if isinstance(x, (list, tuple)) else [x]
+    theta = bev_affine(t_src_to_dst.to(maps[0].dtype), bev_range)
+    grid = F.affine_grid(theta, list(maps[0].shape), align_corners=False)
+    warped = [F.grid_sample(v, grid.to(v.dtype), mode="bilinear", padding_mode="zeros", align_corners=False) for v in maps]
     valid = (grid.abs() <= 1.0).all(dim=-1)[:, None]
-    return warped, valid
+    return (warped if isinstance(x, (list, tuple)) else warped[0]), valid

@@ -259,29 +259,31 @@ class World4V2X(nn.Module):
         valid = torch.ones((rows, 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
         spatial = [k for k, v in (res.aux.items() if res is not None else ())
                    if torch.is_tensor(v) and v.dim() == 4 and v.shape[0] == rows]
-        starts = ego_rows.tolist()
-        if rows > len(starts):  # some sample has other agents
-            # each sample's rows are [ego, others...]: the non-ego rows are taken as slices, warped
-            # as one stack and put back by one concatenation per map (no clone and no boolean-mask
-            # writes, which cost about 5 % of a training step; the same values)
-            def others(v):
-                return torch.cat([v[s + 1 : s + k] for s, k in zip(starts, n) if k > 1])
+        if rows > len(n):  # some sample has other agents
+            # each sample's rows are [ego, others...]: every map is split into those row chunks,
+            # the non-ego chunks are warped as one stack on one sampling grid, and one
+            # concatenation per map puts the rows back. Splits, not slices (a slice's backward
+            # fills a zero tensor of the whole stack, a split's is one concatenation), and no
+            # channel concatenation of the maps (no clone or boolean-mask writes either; the same values)
+            sizes, other = [], []
+            for k in n:
+                sizes += [1] + ([k - 1] if k > 1 else [])
+                other += [False] + ([True] if k > 1 else [])
+            moved_sizes = [k for k, o in zip(sizes, other) if o]
 
-            def merged(full, warped):
-                pieces, o = [], 0
-                for s, k in zip(starts, n):
-                    pieces += [full[s : s + 1], warped[o : o + k - 1]]
-                    o += k - 1
-                return torch.cat(pieces)
+            def moved(v):
+                return torch.cat([c for c, o in zip(torch.split(v, sizes), other) if o])
 
-            parts = [x, m] + [res.aux[k].float() for k in spatial]
+            def put_back(full, warped):
+                w = iter(torch.split(warped, moved_sizes))
+                return torch.cat([next(w) if o else c for c, o in zip(torch.split(full, sizes), other)])
+
+            maps = [x, m] + [res.aux[k].float() for k in spatial]
             with fp32():
-                warped, ok = warp_with_validity(others(torch.cat(parts, dim=1)), others(t), self.bev_range)
-            pieces = torch.split(warped, [p.shape[1] for p in parts], dim=1)
-            x, m = merged(x, pieces[0]), merged(m, pieces[1])
-            for k, full, piece in zip(spatial, parts[2:], pieces[2:]):
-                res.aux[k] = merged(full, piece)
-            valid = merged(valid, ok)
+                warped, ok = warp_with_validity([moved(v) for v in maps], moved(t), self.bev_range)
+            x, m, valid = put_back(x, warped[0]), put_back(m, warped[1]), put_back(valid, ok)
+            for k, full, w in zip(spatial, maps[2:], warped[2:]):
+                res.aux[k] = put_back(full, w)
         if self.comm.frame == "ego":
             ctx.valid = valid
             ctx.memory = state.memory if state is not None else None
