@@ -14,6 +14,31 @@ def test_shipped_configs_load_and_derive_sizes():
     assert load_config("demo_single").model.mode == "single"
     fw = load_config("demo_framewise").model  # the paper's Model 3: SOM on, TCE and CDR off
     assert fw.som.enabled and not (fw.tce.enabled or fw.cdr.enabled)
+    # the finer-grid pair: 0.8 m cells (the first block at stride 1), otherwise Model 0 / Model 3
+    for name, base in (("demo_fine", "demo"), ("demo_framewise_fine", "demo_framewise")):
+        f, b = load_config(name), load_config(base)
+        assert f.bev_shape == (64, 128) and f.bev_cell == pytest.approx((0.8, 0.8))
+        assert f.model.encoder.layer_strides == [1, 2, 2]
+        fd, bd = config_to_dict(f), config_to_dict(b)
+        fd["model"]["encoder"].pop("layer_strides"), bd["model"]["encoder"].pop("layer_strides")
+        assert {k: v for k, v in fd.items() if k != "name"} == {k: v for k, v in bd.items() if k != "name"}
+
+
+def test_every_demo_row_has_a_config_and_its_shipped_checkpoint_loads():
+    """Each row of the main job resolves to a config, and every shipped checkpoint builds its model
+    from its stored config and loads its weights strictly (no retraining needed to run the demo)."""
+    from pathlib import Path
+
+    from world4v2x.engine.demo import ALL_ROWS, EXPERIMENT_PAIRS, load_trained
+
+    ship = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
+    for name, (config, _) in ALL_ROWS.items():
+        load_config(config)
+        if (ship / f"{name}.pt").is_file():
+            model, cfg, _ = load_trained(ship / f"{name}.pt", device="cpu")
+            assert cfg.model.encoder.layer_strides == load_config(config).model.encoder.layer_strides, name
+    assert all(a in ALL_ROWS and b in ALL_ROWS for a, b in EXPERIMENT_PAIRS)
+    assert sorted(p.stem for p in ship.glob("*.pt")) == sorted(n for n in ALL_ROWS if (ship / f"{n}.pt").is_file())
 
 
 def _write(p, data):

@@ -149,6 +149,9 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["results"]["world4v2x"]) == {"sync", "async"}
     assert set(res["comparisons_vs_world4v2x"]) == {"framewise", "single"}
+    # World4V2X against its own control (here the only pair with both rows evaluated)
+    assert set(res["comparisons_pairs"]) == {"world4v2x - framewise"} and "What TCE + CDR add" in text
+    assert res["comparisons_pairs"]["world4v2x - framewise"]["async"] == res["comparisons_vs_world4v2x"]["framewise"]["async"]
     assert [p[0] for p in res["pose_noise_ap07_global"]["world4v2x"]] == [0.0, 0.2]
     assert set(res["sweeps"]) == {"delay", "loss", "noise"} and set(res["sweeps"]["delay"]) == {"world4v2x", "framewise", "single"}
     assert set(res["visibility_async"]["single"]["recall_by_visibility"]) == {"visible", "occluded_recent", "unseen", "cav"}

@@ -164,10 +164,12 @@ class _VisCollector:
 # checkpoints are checkpoints/demo/<name>.pt.
 DEMO_ROWS = {
     "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
+    "world4v2x_fine": ("demo_fine", "Model 0 on the finer grid, 0.8 m cells (experiment)"),
     "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^ (experiment)"),
     "no_som": ("demo_no_som", "Model 1: no SOM"),
     "no_tce": ("demo_no_tce", "Model 2: no TCE"),
     "framewise": ("demo_framewise", "Model 3: SOM + max fusion (frame-wise)"),
+    "framewise_fine": ("demo_framewise_fine", "Model 3 on the finer grid (control of the experiment)"),
     "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control of the experiment)"),
     "maxfuse": ("demo_maxfuse", "max fusion, no SOM (F-Cooper-style)"),
     "single": ("demo_single", "single agent (no communication)"),
@@ -187,6 +189,10 @@ COMPARISON_ROWS = {
     "confidence_v2x": ("demo_confidence_v2x", "Confidence-V2X, rebuilt from a one-line description"),
 }
 ALL_ROWS = {**DEMO_ROWS, **COMPARISON_ROWS}
+# Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
+# under that change. The report prints these pairs besides every row against World4V2X.
+EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_fine", "framewise_fine"),
+                    ("world4v2x_attention", "framewise_attention"))
 
 
 @dataclasses.dataclass
@@ -329,6 +335,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         plot_bandwidth(bandwidth, out / "bandwidth.png")
     timings["visibility_and_sweeps_s"] = time.time() - t
     comparisons = _compare_rows(results)
+    pair_cmp = _compare_pairs(results)
     timings["total_s"] = time.time() - t0
 
     from ..viz import plot_detection_sequence, plot_maps, plot_noise_curve
@@ -341,14 +348,15 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         plot_noise_curve(curves, out / "fig4_pose_noise.png")
     slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
     vis_slim = {n: {k: r[k] for k in ("recall_by_visibility", "ap_by_distance", "num_gt", "ap")} for n, r in visibility.items()}
-    write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "pose_noise_ap07_global": curves,
+    write_json({"results": slim, "comparisons_vs_world4v2x": comparisons,
+                "comparisons_pairs": {f"{a} - {b}": c for (a, b), c in pair_cmp.items()}, "pose_noise_ap07_global": curves,
                 "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames, "bandwidth": bandwidth,
                 "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
                out / "results.json")
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
     report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
-                     sweep_frames, bandwidth)
+                     sweep_frames, bandwidth, pair_cmp)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
@@ -366,8 +374,25 @@ def _compare_rows(results: dict) -> dict:
             for name, r in results.items() if name != "world4v2x"}
 
 
+def _compare_pairs(results: dict, pairs=EXPERIMENT_PAIRS) -> dict:
+    """Each World4V2X variant against its own Model 3 control, when both rows were evaluated."""
+    from ..eval.bootstrap import paired_bootstrap
+
+    return {(a, b): {s: paired_bootstrap(results[a][s], results[b][s]) for s in ("sync", "async")}
+            for a, b in pairs if a in results and b in results}
+
+
+def _cells(cmp: dict) -> str:
+    cells = []
+    for s in ("sync", "async"):
+        for thr in ("0.5", "0.7"):
+            v = cmp[s]["ap"][thr]["global"]
+            cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
+    return " | ".join(cells)
+
+
 def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
-            sweep_frames=0, bandwidth=None) -> str:
+            sweep_frames=0, bandwidth=None, pairs=None) -> str:
     from .bandwidth import bandwidth_table
     from .sweep import sweep_table
 
@@ -394,12 +419,16 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
                   "difference means World4V2X is ahead.", "",
                   "| Row | what | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|---|"]
         for name, cmp in comparisons.items():
-            cells = []
-            for s in ("sync", "async"):
-                for thr in ("0.5", "0.7"):
-                    v = cmp[s]["ap"][thr]["global"]
-                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
-            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | " + " | ".join(cells) + " |")
+            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | " + _cells(cmp) + " |")
+        lines += ["", "`*`: the interval excludes zero.", ""]
+    if pairs:
+        lines += ["## What TCE + CDR add: each World4V2X row minus its Model 3 control, AP % (global sort)", "",
+                  "The same change (grid, aggregation) made to both rows, the same recipe; 95 % paired bootstrap "
+                  "interval over the test scenarios.", "",
+                  "| World4V2X row | its control | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |",
+                  "|---|---|---|---|---|---|"]
+        for (a, b), cmp in pairs.items():
+            lines.append(f"| {a} | {b} | " + _cells(cmp) + " |")
         lines += ["", "`*`: the interval excludes zero.", ""]
     lines += ["## Stability, communication, latency (async)", "",
               "| Method | flip rate | centre jitter (m) | MB/frame | log2 bytes | ms/frame |", "|---|---|---|---|---|---|"]
