@@ -334,8 +334,11 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     if bandwidth:
         plot_bandwidth(bandwidth, out / "bandwidth.png")
     timings["visibility_and_sweeps_s"] = time.time() - t
-    comparisons = _compare_rows(results)
-    pair_cmp = _compare_pairs(results)
+    # every row against World4V2X, and each World4V2X variant against its own Model 3 control
+    done: dict = {}
+    comparisons = {b: c for (_, b), c in _compare_pairs(
+        results, [("world4v2x", n) for n in results if n != "world4v2x"], done).items()}
+    pair_cmp = _compare_pairs(results, EXPERIMENT_PAIRS, done)
     timings["total_s"] = time.time() - t0
 
     from ..viz import plot_detection_sequence, plot_maps, plot_noise_curve
@@ -363,23 +366,16 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     return out / "report.md"
 
 
-def _compare_rows(results: dict) -> dict:
-    """Each row against World4V2X: paired bootstrap over the test scenarios, per setting."""
+def _compare_pairs(results: dict, pairs, done: dict) -> dict:
+    """Row A against row B for each (A, B) of ``pairs`` whose rows were both evaluated: paired
+    bootstrap over the test scenarios, per setting. ``done`` holds the pairs already compared
+    (each pair is bootstrapped once however many tables show it)."""
     from ..eval.bootstrap import paired_bootstrap
 
-    ref = results.get("world4v2x")
-    if ref is None:
-        return {}
-    return {name: {s: paired_bootstrap(ref[s], r[s]) for s in ("sync", "async")}
-            for name, r in results.items() if name != "world4v2x"}
-
-
-def _compare_pairs(results: dict, pairs=EXPERIMENT_PAIRS) -> dict:
-    """Each World4V2X variant against its own Model 3 control, when both rows were evaluated."""
-    from ..eval.bootstrap import paired_bootstrap
-
-    return {(a, b): {s: paired_bootstrap(results[a][s], results[b][s]) for s in ("sync", "async")}
-            for a, b in pairs if a in results and b in results}
+    for a, b in pairs:
+        if a in results and b in results and (a, b) not in done:
+            done[(a, b)] = {s: paired_bootstrap(results[a][s], results[b][s]) for s in ("sync", "async")}
+    return {(a, b): done[(a, b)] for a, b in pairs if (a, b) in done}
 
 
 def _cells(cmp: dict) -> str:
