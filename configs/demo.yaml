@@ -1,5 +1,6 @@
 # The main job on the simulated `demo` dataset, sized for a CPU (DESIGN.md budget:
-# ~0.3 s per training frame on a 128 x 64 pillar grid with 3 agents).
+# ~0.3 s per training frame on a 128 x 64 pillar grid with 3 agents; the 0.8 m BEV grid costs
+# about 2.1x that per step).
 base: base.yaml
 name: world4v2x-demo
 data:
@@ -14,6 +15,9 @@ data:
 model:
   encoder:
     pfn_channels: 32
+    # the first block keeps the 0.8 m pillar resolution: 0.8 m BEV cells (a car is 6 x 2 cells),
+    # chosen on the validation split over 1.6 m cells ([2, 2, 2], `demo_coarse`), issue 9
+    layer_strides: [1, 2, 2]
     layer_nums: [1, 2, 2]
     num_filters: [32, 64, 128]
     num_upsample_filters: [64, 64, 64]

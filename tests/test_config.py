@@ -9,16 +9,17 @@ def test_shipped_configs_load_and_derive_sizes():
     assert c.grid_size == (704, 200, 1)
     assert c.bev_shape == (50, 176)  # OpenCOOD fusion resolution: 0.4 m x stride 2 x shrink 2
     assert c.bev_cell == pytest.approx((1.6, 1.6))
-    d = load_config("demo")
-    assert d.grid_size == (128, 64, 1) and d.bev_shape == (32, 64)
+    d = load_config("demo")  # 0.8 m BEV cells: the first backbone block at stride 1 (issue 9)
+    assert d.grid_size == (128, 64, 1) and d.bev_shape == (64, 128) and d.bev_cell == pytest.approx((0.8, 0.8))
     assert load_config("demo_single").model.mode == "single"
     fw = load_config("demo_framewise").model  # the paper's Model 3: SOM on, TCE and CDR off
     assert fw.som.enabled and not (fw.tce.enabled or fw.cdr.enabled)
-    # the finer-grid pair: 0.8 m cells (the first block at stride 1), otherwise Model 0 / Model 3
-    for name, base in (("demo_fine", "demo"), ("demo_framewise_fine", "demo_framewise")):
+    # the earlier 1.6 m grid (the first block at stride 2), otherwise Model 0 / Model 3 / max fusion
+    for name, base in (("demo_coarse", "demo"), ("demo_framewise_coarse", "demo_framewise"),
+                       ("demo_maxfuse_coarse", "demo_maxfuse")):
         f, b = load_config(name), load_config(base)
-        assert f.bev_shape == (64, 128) and f.bev_cell == pytest.approx((0.8, 0.8))
-        assert f.model.encoder.layer_strides == [1, 2, 2]
+        assert f.bev_shape == (32, 64) and f.bev_cell == pytest.approx((1.6, 1.6))
+        assert f.model.encoder.layer_strides == [2, 2, 2]
         fd, bd = config_to_dict(f), config_to_dict(b)
         fd["model"]["encoder"].pop("layer_strides"), bd["model"]["encoder"].pop("layer_strides")
         assert {k: v for k, v in fd.items() if k != "name"} == {k: v for k, v in bd.items() if k != "name"}

@@ -149,6 +149,7 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     res = json.loads((tmp_path / "demo" / "results.json").read_text())
     assert set(res["results"]["world4v2x"]) == {"sync", "async"}
     assert set(res["comparisons_vs_world4v2x"]) == {"framewise", "single"}
+    assert res["comparison_reference"] == {"framewise": "world4v2x", "single": "world4v2x"}  # one grid here
     # World4V2X against its own control (here the only pair with both rows evaluated)
     assert set(res["comparisons_pairs"]) == {"world4v2x - framewise"} and "What TCE + CDR add" in text
     assert res["comparisons_pairs"]["world4v2x - framewise"]["async"] == res["comparisons_vs_world4v2x"]["framewise"]["async"]
@@ -175,3 +176,19 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
                       bandwidth_levels={"dense": (0.0,)})
     text = report.read_text()
     assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]
+
+
+def test_each_row_is_compared_with_the_world4v2x_row_of_its_own_grid():
+    from world4v2x.engine.demo import world4v2x_reference
+
+    def row(cell):
+        return {"sync": {"model": {"bev_cell_m": [cell, cell]}}}
+
+    results = {"world4v2x": row(0.8), "framewise": row(0.8), "world4v2x_coarse": row(1.6), "v2xvit": row(1.6),
+               "odd": row(0.4)}
+    refs = {n: world4v2x_reference(n, results) for n in results}
+    assert refs == {"world4v2x": None, "framewise": "world4v2x", "world4v2x_coarse": None,
+                    "v2xvit": "world4v2x_coarse", "odd": None}
+    # without the coarse World4V2X row a 1.6 m row has no reference (never one of another grid)
+    del results["world4v2x_coarse"]
+    assert world4v2x_reference("v2xvit", results) is None

@@ -161,22 +161,25 @@ class _VisCollector:
 # ----------------------------------------------------------------------------------------------
 
 # The rows of the report, in the paper's order: name -> (config, what the row is). The shipped
-# checkpoints are checkpoints/demo/<name>.pt.
+# checkpoints are checkpoints/demo/<name>.pt. The Table 2 rows are on the preset's 0.8 m BEV grid;
+# the `_coarse` pair, the attention pair and the comparison methods on the earlier 1.6 m grid
+# (shipped before the preset moved; not yet retrained): each row is compared with the World4V2X
+# row of its own grid (``WORLD4V2X_ROWS``).
 DEMO_ROWS = {
     "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
-    "world4v2x_fine": ("demo_fine", "Model 0 on the finer grid, 0.8 m cells (experiment)"),
-    "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^ (experiment)"),
     "no_som": ("demo_no_som", "Model 1: no SOM"),
     "no_tce": ("demo_no_tce", "Model 2: no TCE"),
     "framewise": ("demo_framewise", "Model 3: SOM + max fusion (frame-wise)"),
-    "framewise_fine": ("demo_framewise_fine", "Model 3 on the finer grid (control of the experiment)"),
-    "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control of the experiment)"),
     "maxfuse": ("demo_maxfuse", "max fusion, no SOM (F-Cooper-style)"),
     "single": ("demo_single", "single agent (no communication)"),
+    "world4v2x_coarse": ("demo_coarse", "Model 0 on the earlier 1.6 m grid (experiment)"),
+    "framewise_coarse": ("demo_framewise_coarse", "Model 3 on the 1.6 m grid (control of the experiment)"),
+    "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^, 1.6 m grid (experiment)"),
+    "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation, 1.6 m grid (control)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
-# trained with the same recipe (checkpoints/demo/README.md). CoST and Confidence-V2X are rebuilt
-# from their published descriptions, without their code.
+# trained with the same recipe (checkpoints/demo/README.md), shipped at 1.6 m cells. CoST and
+# Confidence-V2X are rebuilt from their published descriptions, without their code.
 COMPARISON_ROWS = {
     "late": ("demo_late", "late fusion (boxes, one NMS in the ego frame)"),
     "early": ("demo_early", "early fusion (raw points merged)"),
@@ -189,10 +192,25 @@ COMPARISON_ROWS = {
     "confidence_v2x": ("demo_confidence_v2x", "Confidence-V2X, rebuilt from a one-line description"),
 }
 ALL_ROWS = {**DEMO_ROWS, **COMPARISON_ROWS}
+# The World4V2X rows every other row is compared with: the first of these on the row's own BEV grid.
+WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
 # under that change. The report prints these pairs besides every row against World4V2X.
-EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_fine", "framewise_fine"),
+EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_coarse", "framewise_coarse"),
                     ("world4v2x_attention", "framewise_attention"))
+
+
+def world4v2x_reference(name: str, results: dict) -> str | None:
+    """The World4V2X row that ``name`` is compared with: the first of ``WORLD4V2X_ROWS`` evaluated
+    on the same BEV cell size (a row at 1.6 m cells against World4V2X at 0.8 m would mostly
+    measure the grid), or None when there is none. A World4V2X row has no reference."""
+    if name in WORLD4V2X_ROWS:
+        return None
+    cell = results[name]["sync"]["model"].get("bev_cell_m")
+    for ref in WORLD4V2X_ROWS:
+        if ref in results and results[ref]["sync"]["model"].get("bev_cell_m") == cell:
+            return ref
+    return None
 
 
 @dataclasses.dataclass
@@ -249,7 +267,7 @@ def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=(
 
 
 SWEEP_ROWS = ("world4v2x", "framewise", "single")
-BANDWIDTH_ROWS = ("world4v2x", "where2comm", "ermvp", "confidence_v2x")
+BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "where2comm", "ermvp", "confidence_v2x")
 
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
@@ -336,8 +354,8 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     timings["visibility_and_sweeps_s"] = time.time() - t
     # every row against World4V2X, and each World4V2X variant against its own Model 3 control
     done: dict = {}
-    comparisons = {b: c for (_, b), c in _compare_pairs(
-        results, [("world4v2x", n) for n in results if n != "world4v2x"], done).items()}
+    references = {n: r for n in results if (r := world4v2x_reference(n, results))}
+    comparisons = {b: c for (_, b), c in _compare_pairs(results, [(r, n) for n, r in references.items()], done).items()}
     pair_cmp = _compare_pairs(results, EXPERIMENT_PAIRS, done)
     timings["total_s"] = time.time() - t0
 
@@ -351,7 +369,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         plot_noise_curve(curves, out / "fig4_pose_noise.png")
     slim = {n: {s: {k: v for k, v in r.items() if k != "per_scenario"} for s, r in rs.items()} for n, rs in results.items()}
     vis_slim = {n: {k: r[k] for k in ("recall_by_visibility", "ap_by_distance", "num_gt", "ap")} for n, r in visibility.items()}
-    write_json({"results": slim, "comparisons_vs_world4v2x": comparisons,
+    write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "comparison_reference": references,
                 "comparisons_pairs": {f"{a} - {b}": c for (a, b), c in pair_cmp.items()}, "pose_noise_ap07_global": curves,
                 "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames, "bandwidth": bandwidth,
                 "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
@@ -359,7 +377,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
     report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
-                     sweep_frames, bandwidth, pair_cmp)
+                     sweep_frames, bandwidth, pair_cmp, references)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
@@ -388,7 +406,7 @@ def _cells(cmp: dict) -> str:
 
 
 def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
-            sweep_frames=0, bandwidth=None, pairs=None) -> str:
+            sweep_frames=0, bandwidth=None, pairs=None, references=None) -> str:
     from .bandwidth import bandwidth_table
     from .sweep import sweep_table
 
@@ -410,12 +428,19 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
               "MB/frame and flip rate in the async setting.", "",
               method_table(results, "global", labels), method_table(results, "local", labels)]
     if comparisons:
+        references = references or {}
         lines += ["## Every row against World4V2X (Table 2 ablations first): World4V2X minus the row, AP % (global sort)", "",
-                  "95 % paired bootstrap interval over the test scenarios (2,000 replicates); a positive "
-                  "difference means World4V2X is ahead.", "",
-                  "| Row | what | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|---|"]
+                  "Each row against the World4V2X row of its own BEV grid (column `against`); 95 % paired bootstrap "
+                  "interval over the test scenarios (2,000 replicates); a positive difference means World4V2X is ahead.", "",
+                  "| Row | what | against | cell (m) | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, cmp in comparisons.items():
-            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | " + _cells(cmp) + " |")
+            cell = results[name]["sync"]["model"].get("bev_cell_m")
+            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | {references.get(name, 'world4v2x')} | "
+                         f"{f'{cell[0]:g}' if cell else '?'} | " + _cells(cmp) + " |")
+        no_ref = [n for n in results if n not in WORLD4V2X_ROWS and n not in comparisons]
+        if no_ref:
+            lines += ["", f"Not compared (no World4V2X row on their grid): {', '.join(no_ref)}."]
         lines += ["", "`*`: the interval excludes zero.", ""]
     if pairs:
         lines += ["## What TCE + CDR add: each World4V2X row minus its Model 3 control, AP % (global sort)", "",

@@ -116,7 +116,7 @@ def describe_model(model, cfg: Config, source: str) -> dict:
     return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion,
             "comm": cfg.model.comm.method,
             "som": cfg.model.som.enabled, "tce": cfg.model.tce.enabled, "cdr": cfg.model.cdr.enabled,
-            "cdr_steps": cfg.model.cdr.steps, "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
+            "cdr_steps": cfg.model.cdr.steps, "bev_cell_m": [float(c) for c in cfg.bev_cell], "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
 
 
 def write_json(obj, path) -> None:
