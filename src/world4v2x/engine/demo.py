@@ -206,11 +206,16 @@ def world4v2x_reference(name: str, results: dict) -> str | None:
     measure the grid), or None when there is none. A World4V2X row has no reference."""
     if name in WORLD4V2X_ROWS:
         return None
-    cell = results[name]["sync"]["model"].get("bev_cell_m")
+    cell = _bev_cell(results, name)
     for ref in WORLD4V2X_ROWS:
-        if ref in results and results[ref]["sync"]["model"].get("bev_cell_m") == cell:
+        if ref in results and _bev_cell(results, ref) == cell:
             return ref
     return None
+
+
+def _bev_cell(results: dict, name: str) -> list | None:
+    """The BEV cell size (m) a row was evaluated at, as its results record it (None if absent)."""
+    return results[name]["sync"]["model"].get("bev_cell_m")
 
 
 @dataclasses.dataclass
@@ -407,6 +412,7 @@ def _cells(cmp: dict) -> str:
 
 def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
             sweep_frames=0, bandwidth=None, pairs=None, references=None) -> str:
+    """``references``: row -> the World4V2X row it was compared with (every row of ``comparisons``)."""
     from .bandwidth import bandwidth_table
     from .sweep import sweep_table
 
@@ -428,15 +434,14 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
               "MB/frame and flip rate in the async setting.", "",
               method_table(results, "global", labels), method_table(results, "local", labels)]
     if comparisons:
-        references = references or {}
         lines += ["## Every row against World4V2X (Table 2 ablations first): World4V2X minus the row, AP % (global sort)", "",
                   "Each row against the World4V2X row of its own BEV grid (column `against`); 95 % paired bootstrap "
                   "interval over the test scenarios (2,000 replicates); a positive difference means World4V2X is ahead.", "",
                   "| Row | what | against | cell (m) | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, cmp in comparisons.items():
-            cell = results[name]["sync"]["model"].get("bev_cell_m")
-            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | {references.get(name, 'world4v2x')} | "
+            cell = _bev_cell(results, name)
+            lines.append(f"| {name} | {rows.get(name, ('', name))[1]} | {references[name]} | "
                          f"{f'{cell[0]:g}' if cell else '?'} | " + _cells(cmp) + " |")
         no_ref = [n for n in results if n not in WORLD4V2X_ROWS and n not in comparisons]
         if no_ref:
