@@ -3,6 +3,7 @@
     python benchmarks/train_speed.py --config demo --data data/demo --json bench_out/train_speed.json
     python benchmarks/train_speed.py --config demo --precisions fp32 bf16 --steps 20 --device cuda
     python benchmarks/train_speed.py --baseline-src /tmp/old/src   # also time another checkout, fp32
+    python benchmarks/train_speed.py --precisions bf16 --also 'per-frame encoder:train.clip_encoder=false'
 
 ``--profile FILE`` runs one variant (the first precision) under ``torch.profiler`` instead and
 writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes.
@@ -117,6 +118,9 @@ def main() -> None:
                     help="the dataset for the baseline (default --data): a copy prepared by the baseline's own code, "
                          "whose cache format may differ (so that neither side reads uncached sources)")
     ap.add_argument("--profile", default=None, help="write a torch.profiler operator table of the first precision here (no timing table)")
+    ap.add_argument("--also", action="append", default=[], metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
+                    help="one more variant of this checkout in the first precision, with these overrides on top "
+                         "(repeatable), e.g. 'per-frame encoder:train.clip_encoder=false'")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()
@@ -126,13 +130,21 @@ def main() -> None:
         return
     variants = [(f"baseline {a.baseline_src}", "fp32", a.baseline_src)] if a.baseline_src else []
     variants += [(p, p, None) for p in a.precisions]
+    extra = {}
+    for spec in a.also:
+        label, sep, over = spec.partition(":")
+        if not sep or not over or any("=" not in kv for kv in over.split(",")):
+            sys.exit(f"--also {spec!r}: expected LABEL:KEY=VALUE[,KEY=VALUE]")
+        label = f"{a.precisions[0]} {label}"
+        variants.append((label, a.precisions[0], None))
+        extra[label] = over.split(",")
     data_of = {f"baseline {a.baseline_src}": a.baseline_data or a.data}
     best: dict = {}
     for _ in range(a.repeats):
         for label, prec, src in variants:
             cmd = [sys.executable, __file__, "--child", "--config", a.config, "--data", data_of.get(label, a.data), "--precisions", prec,
                    "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
-                   *a.overrides]
+                   *a.overrides, *extra.get(label, [])]
             env = dict(os.environ)
             if src:
                 env["PYTHONPATH"] = str(Path(src).resolve())

@@ -13,6 +13,7 @@ from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
 from world4v2x.models.observability import normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
+from world4v2x.models.world_model import ego_only
 
 
 @pytest.fixture(scope="module")
@@ -287,3 +288,83 @@ def test_attention_baseline_is_registered_and_runs(tiny_cfg, clip_steps):
     m = FUSIONS["attention"](channels=4)
     x = torch.randn(1, 4, 3, 5)
     torch.testing.assert_close(m(x, torch.ones(1, 1, 3, 5, dtype=torch.bool), torch.tensor([1])), x)
+
+
+def test_burn_in_frames_precede_each_clip(tiny_cfg):
+    """train.burn_in_frames = B: each clip item is B + L frames, the B frames before the clip's
+    start (frame 0 repeated, each a scenario start, where the scenario has fewer before it)."""
+    base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=2", "data.clip_stride=1"])
+    ds = ClipDataset(base, cfg)
+    L = cfg.data.clip_length
+    for i, (scn, start) in enumerate(ds.items):
+        frames = ds[i]
+        want = [max(k, 0) for k in range(start - 2, start + L)]
+        assert [f.frame for f in frames] == want
+        assert [f.scenario_start for f in frames] == [t == 0 for t in want]
+        if start >= 3:
+            break
+    else:
+        pytest.fail("no clip starts after frame 2 in the tiny split")
+
+
+def test_burn_in_runs_the_model_as_deployed_without_gradient(tiny_cfg):
+    """The clip's loss starts from the memory the eval-mode model carries over the burn-in frames
+    (no gradient through them), and the model is back in training mode afterwards."""
+    base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=2", "data.clip_stride=1"])
+    ds = ClipDataset(base, cfg)
+    i = next(k for k, (_, s) in enumerate(ds.items) if s >= 2)
+    steps = collate_clips([ds[i]])
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    torch.manual_seed(1)
+    got = ClipObjective(model, cfg)(steps)["total"]
+    assert model.training and all(m.training for m in model.modules())
+    got.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    got = got.detach()
+    # by hand: eval-mode burn-in, then the clip in training mode from its memory (the BatchNorm
+    # running statistics as they were: the clip's training-mode frames updated them)
+    model.load_state_dict(before)
+    model.eval()
+    with torch.no_grad():
+        state = None
+        for b in steps[:2]:
+            state = model(b, state).state
+    model.train()
+    plain = load_config("tiny", [f"data.root={tiny_cfg.data.root}"])
+    torch.manual_seed(1)
+    want = ClipObjective(model, plain)._clip_from(steps[2:], state.detach())["total"]
+    torch.testing.assert_close(got, want)
+    torch.manual_seed(1)
+    cold = ClipObjective(model, plain)(steps[2:])["total"]
+    assert not torch.allclose(got, cold)  # the burn-in memory changes the clip's loss
+
+
+@pytest.mark.parametrize("mode", ["cooperative", "single"])
+def test_clip_encoder_gives_each_frame_its_own_maps(tiny_cfg, clip_steps, mode):
+    """train.clip_encoder: the clip's frames through the encoder in one call. With BatchNorm on
+    its running statistics (the only thing the stacking changes is the batch of the statistics)
+    the clip's loss and every frame's output equal the frame-by-frame encoder's."""
+    over = [f"data.root={tiny_cfg.data.root}"] + (["model.mode=single"] if mode == "single" else [])
+    torch.manual_seed(0)
+    model = build_model(load_config("tiny", over)).train()
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            m.eval()
+    losses = []
+    for flag in ("true", "false"):
+        cfg = load_config("tiny", over + [f"train.clip_encoder={flag}"])
+        torch.manual_seed(1)
+        losses.append(ClipObjective(model, cfg)(clip_steps)["total"])
+    torch.testing.assert_close(losses[0], losses[1], rtol=1e-5, atol=1e-5)
+    feats = model.encode_frames(clip_steps)
+    for b, x in zip(clip_steps, feats):
+        want = model.encode_frames([b])[0]  # the frame alone, same precision
+        rows = int((b if mode == "cooperative" else ego_only(b)).record_len.sum())
+        assert x.shape[0] == rows
+        torch.testing.assert_close(x, want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="agent maps"):
+        model(clip_steps[0], None, feats[0][:1])

@@ -245,6 +245,15 @@ class TrainConfig:
     # warm start: a checkpoint whose matching weights (same name and shape) initialise the model
     # before step 0, e.g. a trained Model 3 for World4V2X (encoder, SOM, head); "" = none
     init_from: str = ""
+    # truncated back-propagation with a burn-in: before each clip's L frames, the model runs over
+    # the scenario's B preceding frames as it runs at test time (eval mode, no gradient) and the
+    # clip starts from that memory instead of an empty one (a clip near the scenario start gets
+    # fewer, the memory then starts empty at frame 0 as in the test stream); models without a
+    # memory skip them. 0: every clip starts from an empty memory
+    burn_in_frames: int = 0
+    # the clip's frames through the encoder in one call (BatchNorm statistics over the clip);
+    # false: one encoder call per frame (per-frame statistics, as before 2026-12-16)
+    clip_encoder: bool = True
 
 
 @dataclass
@@ -342,6 +351,7 @@ class Config:
         ("data.voxel_size", 0.0, None, False), ("data.max_points_per_pillar", 1, None, True),
         ("data.max_pillars", 1, None, True), ("data.comm_range", 0.0, None, False), ("data.max_agents", 1, None, True),
         ("data.clip_length", 1, None, True), ("data.clip_stride", 1, None, True), ("data.recent_frames", 1, None, True),
+        ("train.burn_in_frames", 0, None, True),
         ("wild.transmission_delay_ms", 0.0, None, True), ("wild.backbone_delay_ms", 0.0, None, True),
         ("wild.pose_noise_xy", 0.0, None, True), ("wild.pose_noise_yaw", 0.0, None, True),
         ("wild.message_loss", 0.0, 1.0, True),

@@ -158,7 +158,8 @@ def collate_clips(clips: list[list[FrameInput]]) -> list[CoopBatch]:
 
 
 class ClipDataset(torch.utils.data.Dataset):
-    """Training clips of L consecutive frames of one scenario with one random CAV ego."""
+    """Training clips of L consecutive frames of one scenario with one random CAV ego, each
+    preceded by ``train.burn_in_frames`` frames (B + L frames per item)."""
 
     def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None):
         self.base = base
@@ -181,10 +182,15 @@ class ClipDataset(torch.utils.data.Dataset):
         scn, start = self.items[i]
         g = np.random.default_rng([self.cfg.train.seed, self.epoch, i])
         ego = int(g.choice(scn.cavs))
+        burn = self.cfg.train.burn_in_frames
         out = []
-        for t in range(start, start + self.cfg.data.clip_length):
+        # B burn-in frames, then the clip's L: frames before the scenario start are frame 0 again,
+        # each a scenario start (so the memory entering frame 0 is empty, as in the test stream)
+        for k in range(start - burn, start + self.cfg.data.clip_length):
+            t = max(k, 0)
             s = self.base.sample(scn, t, ego, self.wild)
-            s.scenario_start = t == start  # memory starts empty at every clip
+            # without a burn-in the memory starts empty at every clip; with one, only at frame 0
+            s.scenario_start = (t == 0) if burn else (t == start)
             out.append(prepare_frame(s, self.cfg, g))
         return out
 

@@ -60,9 +60,33 @@ class ClipObjective(nn.Module):
 
     def _clip(self, steps: list, fp32) -> dict:
         cfg, net = self.cfg, self.model
-        state, terms = None, {}
-        for batch in steps:
-            out = net(batch, state)
+        state = None
+        burn = cfg.train.burn_in_frames
+        if burn:
+            warm, steps = steps[:burn], steps[burn:]
+            if net.stateful:
+                # the memory the deployed model would carry into the clip: eval mode (running
+                # BatchNorm statistics, the full noise-free reverse chain), no gradient
+                net.eval()
+                try:
+                    with torch.no_grad():
+                        for batch in warm:
+                            state = net(batch, state).state
+                finally:
+                    net.train()
+                state = state.detach()
+        return self._clip_from(steps, state, fp32)
+
+    def _clip_from(self, steps: list, state, fp32=None) -> dict:
+        """The clip's mean loss from ``state`` (None: an empty memory)."""
+        cfg, net = self.cfg, self.model
+        fp32 = fp32 or (lambda: full_precision(steps[0].pillars.device))
+        terms = {}
+        # the encoder does not depend on the memory: one call for the whole clip (training)
+        feats = (net.encode_frames(steps) if net.training and cfg.train.clip_encoder and len(steps) > 1
+                 else [None] * len(steps))
+        for batch, x in zip(steps, feats):
+            out = net(batch, state, x)
             state = out.state
             with fp32():  # the loss in fp32
                 tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
