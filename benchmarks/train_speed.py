@@ -3,7 +3,7 @@
     python benchmarks/train_speed.py --config demo --data data/demo --json bench_out/train_speed.json
     python benchmarks/train_speed.py --config demo --precisions fp32 bf16 --steps 20 --device cuda
     python benchmarks/train_speed.py --baseline-src /tmp/old/src   # also time another checkout, fp32
-    python benchmarks/train_speed.py --precisions bf16 --also 'per-frame encoder:train.clip_encoder=false'
+    python benchmarks/train_speed.py --precisions bf16 --also 'no burn-in:train.burn_in_frames=0'
 
 ``--profile FILE`` runs one variant (the first precision) under ``torch.profiler`` instead and
 writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes.
@@ -59,7 +59,11 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
         model = to_memory_format(model, cfg, dev)
     obj = ClipObjective(model, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
-    clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild)
+    try:
+        from world4v2x.engine.train import burn_in_frames
+        clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild, burn_in=burn_in_frames(cfg, model))
+    except ImportError:  # a checkout from before the burn-in
+        clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild)
     b = cfg.train.batch_size
     order = [list(range(i, i + b)) for i in range(0, len(clips) - b + 1, b)][: steps + warmup]
     loader = torch.utils.data.DataLoader(clips, batch_sampler=order, collate_fn=collate_clips,
@@ -120,7 +124,7 @@ def main() -> None:
     ap.add_argument("--profile", default=None, help="write a torch.profiler operator table of the first precision here (no timing table)")
     ap.add_argument("--also", action="append", default=[], metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
                     help="one more variant of this checkout in the first precision, with these overrides on top "
-                         "(repeatable), e.g. 'per-frame encoder:train.clip_encoder=false'")
+                         "(repeatable), e.g. 'no burn-in:train.burn_in_frames=0'")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()

@@ -7,3 +7,5 @@ name: world4v2x-coarse-demo
 model:
   encoder:
     layer_strides: [2, 2, 2]
+train:
+  burn_in_frames: 0  # the recipe of the shipped `world4v2x_coarse.pt` (trained before the burn-in)

@@ -5,3 +5,5 @@ name: maxfuse-coarse-demo
 model:
   encoder:
     layer_strides: [2, 2, 2]
+train:
+  burn_in_frames: 0  # the recipe of the shipped checkpoints on this grid (trained before the burn-in)

@@ -28,3 +28,4 @@ train:
   log_every: 1
   val_max_frames: 6
   num_workers: 0
+  burn_in_frames: 0  # the tests set it where they test it (tests/test_model.py)

@@ -22,6 +22,9 @@ def test_shipped_configs_load_and_derive_sizes():
         assert f.model.encoder.layer_strides == [2, 2, 2]
         fd, bd = config_to_dict(f), config_to_dict(b)
         fd["model"]["encoder"].pop("layer_strides"), bd["model"]["encoder"].pop("layer_strides")
+        # the 1.6 m rows were trained before the burn-in (the recipe of their shipped weights)
+        assert f.train.burn_in_frames == 0 and fd["train"].pop("burn_in_frames") == 0
+        bd["train"].pop("burn_in_frames")
         assert {k: v for k, v in fd.items() if k != "name"} == {k: v for k, v in bd.items() if k != "name"}
 
 

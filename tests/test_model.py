@@ -6,14 +6,13 @@ import torch
 
 from world4v2x.config import load_config
 from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
-from world4v2x.engine.train import ClipObjective
+from world4v2x.engine.train import ClipObjective, burn_in_frames
 from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
 from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
 from world4v2x.models.observability import normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
-from world4v2x.models.world_model import ego_only
 
 
 @pytest.fixture(scope="module")
@@ -341,30 +340,8 @@ def test_burn_in_runs_the_model_as_deployed_without_gradient(tiny_cfg):
     torch.manual_seed(1)
     cold = ClipObjective(model, plain)(steps[2:])["total"]
     assert not torch.allclose(got, cold)  # the burn-in memory changes the clip's loss
-
-
-@pytest.mark.parametrize("mode", ["cooperative", "single"])
-def test_clip_encoder_gives_each_frame_its_own_maps(tiny_cfg, clip_steps, mode):
-    """train.clip_encoder: the clip's frames through the encoder in one call. With BatchNorm on
-    its running statistics (the only thing the stacking changes is the batch of the statistics)
-    the clip's loss and every frame's output equal the frame-by-frame encoder's."""
-    over = [f"data.root={tiny_cfg.data.root}"] + (["model.mode=single"] if mode == "single" else [])
-    torch.manual_seed(0)
-    model = build_model(load_config("tiny", over)).train()
-    for m in model.modules():
-        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-            m.eval()
-    losses = []
-    for flag in ("true", "false"):
-        cfg = load_config("tiny", over + [f"train.clip_encoder={flag}"])
-        torch.manual_seed(1)
-        losses.append(ClipObjective(model, cfg)(clip_steps)["total"])
-    torch.testing.assert_close(losses[0], losses[1], rtol=1e-5, atol=1e-5)
-    feats = model.encode_frames(clip_steps)
-    for b, x in zip(clip_steps, feats):
-        want = model.encode_frames([b])[0]  # the frame alone, same precision
-        rows = int((b if mode == "cooperative" else ego_only(b)).record_len.sum())
-        assert x.shape[0] == rows
-        torch.testing.assert_close(x, want, rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match="agent maps"):
-        model(clip_steps[0], None, feats[0][:1])
+    # a model without a memory has nothing to carry: its clips come without burn-in frames
+    frame_wise = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=2", "model.tce.enabled=false",
+                                      "model.cdr.enabled=false"])
+    assert burn_in_frames(frame_wise, build_model(frame_wise)) == 0 and burn_in_frames(cfg, model) == 2
+    assert len(ClipDataset(base, frame_wise, burn_in=0)[i]) == cfg.data.clip_length

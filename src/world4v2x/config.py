@@ -251,9 +251,6 @@ class TrainConfig:
     # fewer, the memory then starts empty at frame 0 as in the test stream); models without a
     # memory skip them. 0: every clip starts from an empty memory
     burn_in_frames: int = 0
-    # the clip's frames through the encoder in one call (BatchNorm statistics over the clip);
-    # false: one encoder call per frame (per-frame statistics, as before 2026-12-16)
-    clip_encoder: bool = True
 
 
 @dataclass

@@ -159,12 +159,14 @@ def collate_clips(clips: list[list[FrameInput]]) -> list[CoopBatch]:
 
 class ClipDataset(torch.utils.data.Dataset):
     """Training clips of L consecutive frames of one scenario with one random CAV ego, each
-    preceded by ``train.burn_in_frames`` frames (B + L frames per item)."""
+    preceded by ``burn_in`` frames (B + L frames per item)."""
 
-    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None):
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, burn_in: int | None = None):
         self.base = base
         self.cfg = cfg
         self.wild = wild or base.wild
+        # None: train.burn_in_frames (the trainer passes 0 for a model without a memory)
+        self.burn_in = cfg.train.burn_in_frames if burn_in is None else int(burn_in)
         self.items = base.clips(cfg.data.clip_length, cfg.data.clip_stride)
         self.epoch = 0
         if not self.items:
@@ -182,7 +184,7 @@ class ClipDataset(torch.utils.data.Dataset):
         scn, start = self.items[i]
         g = np.random.default_rng([self.cfg.train.seed, self.epoch, i])
         ego = int(g.choice(scn.cavs))
-        burn = self.cfg.train.burn_in_frames
+        burn = self.burn_in
         out = []
         # B burn-in frames, then the clip's L: frames before the scenario start are frame 0 again,
         # each a scenario start (so the memory entering frame 0 is empty, as in the test stream)

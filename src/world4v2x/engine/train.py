@@ -43,6 +43,12 @@ def get_lr(step: int, total: int, cfg: Config) -> float:
     return t.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
+def burn_in_frames(cfg: Config, model: nn.Module) -> int:
+    """``train.burn_in_frames`` for a model with a memory; 0 for one without (nothing to carry):
+    its clips are then loaded without them."""
+    return cfg.train.burn_in_frames if getattr(model, "stateful", False) else 0
+
+
 class ClipObjective(nn.Module):
     """Runs the model over a clip (memory carried frame to frame) and returns the mean loss."""
 
@@ -59,22 +65,21 @@ class ClipObjective(nn.Module):
             return self._clip(steps, lambda: full_precision(dev))
 
     def _clip(self, steps: list, fp32) -> dict:
-        cfg, net = self.cfg, self.model
+        net = self.model
         state = None
-        burn = cfg.train.burn_in_frames
+        burn = burn_in_frames(self.cfg, net)
         if burn:
             warm, steps = steps[:burn], steps[burn:]
-            if net.stateful:
-                # the memory the deployed model would carry into the clip: eval mode (running
-                # BatchNorm statistics, the full noise-free reverse chain), no gradient
-                net.eval()
-                try:
-                    with torch.no_grad():
-                        for batch in warm:
-                            state = net(batch, state).state
-                finally:
-                    net.train()
-                state = state.detach()
+            # the memory the deployed model would carry into the clip: eval mode (running
+            # BatchNorm statistics, the full noise-free reverse chain), no gradient
+            net.eval()
+            try:
+                with torch.no_grad():
+                    for batch in warm:
+                        state = net(batch, state).state
+            finally:
+                net.train()
+            state = state.detach()
         return self._clip_from(steps, state, fp32)
 
     def _clip_from(self, steps: list, state, fp32=None) -> dict:
@@ -82,11 +87,8 @@ class ClipObjective(nn.Module):
         cfg, net = self.cfg, self.model
         fp32 = fp32 or (lambda: full_precision(steps[0].pillars.device))
         terms = {}
-        # the encoder does not depend on the memory: one call for the whole clip (training)
-        feats = (net.encode_frames(steps) if net.training and cfg.train.clip_encoder and len(steps) > 1
-                 else [None] * len(steps))
-        for batch, x in zip(steps, feats):
-            out = net(batch, state, x)
+        for batch in steps:
+            out = net(batch, state)
             state = out.state
             with fp32():  # the loss in fp32
                 tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
@@ -176,8 +178,11 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         runner = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
 
     base = CoopDataset(cfg.data, cfg.wild, "train")
-    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if cfg.train.async_finetune_fraction > 0 else cfg.wild)
-    async_clips = ClipDataset(base, cfg, wild_for(cfg, "async")) if cfg.train.async_finetune_fraction > 0 else None
+    burn = burn_in_frames(cfg, model)
+    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if cfg.train.async_finetune_fraction > 0 else cfg.wild,
+                             burn_in=burn)
+    async_clips = (ClipDataset(base, cfg, wild_for(cfg, "async"), burn_in=burn) if cfg.train.async_finetune_fraction > 0
+                   else None)
     global_batch = cfg.train.batch_size * world
     per_epoch = max(1, len(sync_clips) // global_batch)
     total = cfg.train.max_steps or cfg.train.epochs * per_epoch

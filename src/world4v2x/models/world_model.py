@@ -157,10 +157,7 @@ class World4V2X(nn.Module):
         self.timer = StageTimer()
 
     # ------------------------------------------------------------------------------------------
-    def forward(self, batch: CoopBatch, state: WorldState | None = None,
-                features: torch.Tensor | None = None) -> ModelOutput:
-        """One frame. ``features``: this frame's PointPillars maps when already computed
-        (``encode_frames``), else the encoder runs here."""
+    def forward(self, batch: CoopBatch, state: WorldState | None = None) -> ModelOutput:
         # bf16 autocast over the whole frame when the precision says so (one region, so each
         # weight is cast once); the warps, the SOM normalisation, the DDIM arithmetic and the
         # outputs stay fp32 (``full_precision`` regions, ``.float()`` at every stage boundary)
@@ -169,44 +166,21 @@ class World4V2X(nn.Module):
         with autocast(bf16, dev):
             if self.mode == "late" and not self.training:
                 return self._late(batch, bf16)
-            return self._forward(batch, state, bf16, lambda: full_precision(dev), features)
-
-    def encode_frames(self, batches: list) -> list:
-        """The PointPillars maps of several frames (a training clip) in one encoder call: every
-        frame's agent rows stacked, (sum N_t, D, H, W) per frame back. Nothing in the encoder
-        depends on the memory, so only the recurrent stages need the frame loop; in training
-        mode BatchNorm then normalises over the whole clip instead of each frame (the same
-        function at inference, running statistics). One call of L x the rows runs faster than L
-        calls on a CPU (``benchmarks/train_speed.py``)."""
-        dev = batches[0].pillars.device
-        bf16 = use_bf16(self.precision, dev)
-        if self.single or self.mode == "late":
-            batches = [ego_only(b) for b in batches]
-        rows = [int(b.record_len.sum()) for b in batches]
-        offsets = torch.tensor([0] + rows[:-1], device=dev).cumsum(0).tolist()
-        coords = torch.cat([b.pillar_coords + torch.tensor([o, 0, 0], device=dev, dtype=b.pillar_coords.dtype)
-                            for b, o in zip(batches, offsets)])
-        with autocast(bf16, dev), self.timer("encoder"):
-            x = self.encoder(torch.cat([b.pillars for b in batches]), torch.cat([b.pillar_counts for b in batches]),
-                             coords, sum(rows), channels_last=bf16 and self.channels_last).float()
-        return list(torch.split(x, rows))
+            return self._forward(batch, state, bf16, lambda: full_precision(dev))
 
     @property
     def stateful(self) -> bool:
         """Whether frames depend on earlier frames (memory, history or a receiver memory)."""
         return self.tce is not None or self.history_frames > 0 or getattr(self.comm, "stateful", False)
 
-    def _forward(self, batch: CoopBatch, state: WorldState | None, bf16: bool, fp32, x=None) -> ModelOutput:
+    def _forward(self, batch: CoopBatch, state: WorldState | None, bf16: bool, fp32) -> ModelOutput:
         if self.single or self.mode == "late":  # late fusion trains the single-agent detector
             batch = ego_only(batch)
         rows = int(batch.record_len.sum())
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
-        if x is None:
-            with self.timer("encoder"):
-                x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
-                                 channels_last=bf16 and self.channels_last).float()
-        elif x.shape[0] != rows:
-            raise ValueError(f"features for {x.shape[0]} agent maps, the batch has {rows}")
+        with self.timer("encoder"):
+            x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
+                             channels_last=bf16 and self.channels_last).float()
         if self.stateful:
             with fp32():
                 state = self._prepare_state(state, batch, x)
