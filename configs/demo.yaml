@@ -35,10 +35,10 @@ train:
   # sync-then-async recipe: the last quarter of the steps sees delay and pose noise
   async_finetune_fraction: 0.25
   # truncated BPTT with a burn-in: each clip starts from the memory the model itself carries over
-  # the 3 frames before it (eval mode, no gradient), so the loss sees an older memory and can
-  # teach the model to clear what it sustains; models without a memory skip it. Chosen on the
-  # validation split (docs/experiments.md, 2026-12-16): sync / async AP@0.7 59.71 / 55.75
-  # against 55.73 / 50.37 without it. Costs about 1.4x per World4V2X step.
+  # the 3 frames before it (eval mode, no gradient), so the loss sees the older memories of the
+  # test stream; models without a memory skip it. Chosen on the validation split
+  # (docs/experiments.md, 2026-12-16): sync / async AP@0.7 59.71 / 55.75 against 55.73 / 50.37
+  # without it. Costs about 1.4x per World4V2X step.
   burn_in_frames: 3
   warmup_steps: 30
   ckpt_every: 100
