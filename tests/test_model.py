@@ -345,3 +345,6 @@ def test_burn_in_runs_the_model_as_deployed_without_gradient(tiny_cfg):
                                       "model.cdr.enabled=false"])
     assert burn_in_frames(frame_wise, build_model(frame_wise)) == 0 and burn_in_frames(cfg, model) == 2
     assert len(ClipDataset(base, frame_wise, burn_in=0)[i]) == cfg.data.clip_length
+    # a clip loaded without its burn-in frames is an error, not frames silently dropped
+    with pytest.raises(ValueError, match="burn-in frames"):
+        ClipObjective(model, cfg)(steps[2:])

@@ -69,16 +69,21 @@ class ClipObjective(nn.Module):
         state = None
         burn = burn_in_frames(self.cfg, net)
         if burn:
+            if len(steps) != burn + self.cfg.data.clip_length:
+                raise ValueError(f"a clip of {len(steps)} frames: train.burn_in_frames={burn} needs {burn} burn-in frames "
+                                 f"before the data.clip_length={self.cfg.data.clip_length} (ClipDataset(..., burn_in="
+                                 f"burn_in_frames(cfg, model)) loads them)")
             warm, steps = steps[:burn], steps[burn:]
             # the memory the deployed model would carry into the clip: eval mode (running
             # BatchNorm statistics, the full noise-free reverse chain), no gradient
+            was_training = net.training
             net.eval()
             try:
                 with torch.no_grad():
                     for batch in warm:
                         state = net(batch, state).state
             finally:
-                net.train()
+                net.train(was_training)
             state = state.detach()
         return self._clip_from(steps, state, fp32)
 
