@@ -294,7 +294,7 @@ def test_burn_in_frames_precede_each_clip(tiny_cfg):
     start (frame 0 repeated, each a scenario start, where the scenario has fewer before it)."""
     base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
     cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=2", "data.clip_stride=1"])
-    ds = ClipDataset(base, cfg)
+    ds = ClipDataset(base, cfg, burn_in=burn_in_frames(cfg, build_model(cfg)))
     L = cfg.data.clip_length
     for i, (scn, start) in enumerate(ds.items):
         frames = ds[i]
@@ -312,7 +312,7 @@ def test_burn_in_runs_the_model_as_deployed_without_gradient(tiny_cfg):
     (no gradient through them), and the model is back in training mode afterwards."""
     base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
     cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=2", "data.clip_stride=1"])
-    ds = ClipDataset(base, cfg)
+    ds = ClipDataset(base, cfg, burn_in=burn_in_frames(cfg, build_model(cfg)))
     i = next(k for k, (_, s) in enumerate(ds.items) if s >= 2)
     steps = collate_clips([ds[i]])
     torch.manual_seed(0)

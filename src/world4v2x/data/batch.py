@@ -161,12 +161,13 @@ class ClipDataset(torch.utils.data.Dataset):
     """Training clips of L consecutive frames of one scenario with one random CAV ego, each
     preceded by ``burn_in`` frames (B + L frames per item)."""
 
-    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, burn_in: int | None = None):
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, burn_in: int = 0):
         self.base = base
         self.cfg = cfg
         self.wild = wild or base.wild
-        # None: train.burn_in_frames (the trainer passes 0 for a model without a memory)
-        self.burn_in = cfg.train.burn_in_frames if burn_in is None else int(burn_in)
+        # the caller that knows the model decides (``engine.train.burn_in_frames``: 0 without a
+        # memory), so a frame-wise model is never handed burn-in frames to train on as clip frames
+        self.burn_in = int(burn_in)
         self.items = base.clips(cfg.data.clip_length, cfg.data.clip_stride)
         self.epoch = 0
         if not self.items:
