@@ -4,6 +4,8 @@
     python benchmarks/train_speed.py --config demo --precisions fp32 bf16 --steps 20 --device cuda
     python benchmarks/train_speed.py --baseline-src /tmp/old/src   # also time another checkout, fp32
     python benchmarks/train_speed.py --precisions bf16 --also 'no burn-in:train.burn_in_frames=0'
+    python benchmarks/train_speed.py --config demo_coarse --baseline-src /tmp/old/src --baseline-config demo \
+        --baseline-data /tmp/old_data --precisions bf16 --steps 12 --warmup 3 --repeats 3
 
 ``--profile FILE`` runs one variant (the first precision) under ``torch.profiler`` instead and
 writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes.
@@ -11,8 +13,9 @@ writes the operators' table (self CPU time, top 40) to FILE: where a step's time
 ``--repeats`` runs every variant that many times, interleaved, and keeps each one's fastest run
 (a shared CPU's speed drifts between runs; interleaving keeps the comparison fair).
 
-Each precision runs in its own process on the real training clips of ``--data`` (the loader, the
-clip forward, backward and the optimiser step all counted; validation off). The first
+Each precision runs in its own process on the real training clips of ``--data`` (the loader and
+the trainer's own step, ``engine.train.train_step``: the clip forward, backward, gradient clipping
+and the optimiser step, all counted; validation off). The first
 ``--warmup`` steps are not timed. A frame-sample is one agent-set at one time step: a step of
 batch B clips of L frames trains on B x L of them.
 """
@@ -58,7 +61,21 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
     if describe is not None:
         model = to_memory_format(model, cfg, dev)
     obj = ClipObjective(model, cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    try:  # the trainer's own optimiser and step
+        from world4v2x.engine.train import make_optimizer, train_step
+    except ImportError:  # a checkout from before them: its trainer's step, written out
+        make_optimizer = None
+
+        def train_step(runner, opt, steps, model, cfg):
+            terms = runner(steps)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            if cfg.train.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            opt.step()
+            return terms
+    opt = (make_optimizer(model, cfg) if make_optimizer is not None
+           else torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay))
     try:
         from world4v2x.engine.train import burn_in_frames
         clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild, burn_in=burn_in_frames(cfg, model))
@@ -81,10 +98,7 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
             prof.start()
         t_got = time.perf_counter()
         clip = [x.to(dev) for x in clip]
-        terms = obj(clip)
-        opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        opt.step()
+        terms = train_step(obj, opt, clip, model, cfg)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t_end = time.perf_counter()
@@ -117,7 +131,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--baseline-src", default=None, help="another checkout's src/ to time as well (fp32), e.g. main before a change")
+    ap.add_argument("--baseline-src", default=None, help="another checkout's src/ to time as well (in --baseline-precision), e.g. main before a change")
+    ap.add_argument("--baseline-config", default=None,
+                    help="the baseline's config (default --config): the same recipe under the name that checkout has, "
+                         "e.g. its 'demo' for this checkout's 'demo_coarse'")
+    ap.add_argument("--baseline-precision", default="fp32",
+                    help="the baseline's precision (fp32: a checkout from before the precision setting runs fp32 anyway)")
     ap.add_argument("--baseline-data", default=None,
                     help="the dataset for the baseline (default --data): a copy prepared by the baseline's own code, "
                          "whose cache format may differ (so that neither side reads uncached sources)")
@@ -132,7 +151,7 @@ def main() -> None:
         r = child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides, a.profile)
         print(json.dumps(r) if a.child else f"{r['s_per_step']:.3f} s/step under the profiler; table in {a.profile}")
         return
-    variants = [(f"baseline {a.baseline_src}", "fp32", a.baseline_src)] if a.baseline_src else []
+    variants = [(f"baseline {a.baseline_src}", a.baseline_precision, a.baseline_src)] if a.baseline_src else []
     variants += [(p, p, None) for p in a.precisions]
     extra = {}
     for spec in a.also:
@@ -143,10 +162,12 @@ def main() -> None:
         variants.append((label, a.precisions[0], None))
         extra[label] = over.split(",")
     data_of = {f"baseline {a.baseline_src}": a.baseline_data or a.data}
+    config_of = {f"baseline {a.baseline_src}": a.baseline_config or a.config}
     best: dict = {}
     for _ in range(a.repeats):
         for label, prec, src in variants:
-            cmd = [sys.executable, __file__, "--child", "--config", a.config, "--data", data_of.get(label, a.data), "--precisions", prec,
+            cmd = [sys.executable, __file__, "--child", "--config", config_of.get(label, a.config), "--data", data_of.get(label, a.data),
+                   "--precisions", prec,
                    "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
                    *a.overrides, *extra.get(label, [])]
             env = dict(os.environ)

@@ -151,6 +151,43 @@ def test_cache_is_trusted_by_content_not_by_modification_time(handmade):
     np.testing.assert_array_equal(again.agents[0].points, after.agents[0].points)
 
 
+def test_one_dataset_rereads_an_edited_frame_yaml(handmade):
+    """The dataset keeps the frame yamls it read last (a clip reads each several times), but an
+    edited yaml (or a prepared cache written since) is read anew by the same instance."""
+    ds = _ds(handmade)
+    scn = ds.scenarios[0]
+    a = ds.sample(scn, 2, 10)
+    assert ds.sample(scn, 2, 10).agents[0].true_pose[0] == a.agents[0].true_pose[0]
+    yml = scn.frame_path(10, 2, ".yaml")
+    meta = yaml.safe_load(yml.read_text())
+    meta["lidar_pose"][0] += 2.0
+    yml.write_text(yaml.safe_dump(meta))
+    b = ds.sample(scn, 2, 10)
+    assert b.agents[0].true_pose[0] == pytest.approx(a.agents[0].true_pose[0] + 2.0)
+    prepare_cache(handmade, progress=False)  # the cache, written now, holds the edited yaml
+    assert ds.sample(scn, 2, 10).agents[0].true_pose[0] == pytest.approx(b.agents[0].true_pose[0])
+
+
+def test_source_fingerprint_follows_a_rewrite_in_the_same_process(tmp_path):
+    """The per-process memo of source hashes is keyed by the file's status: a rewrite with the
+    same size and the same modification time (ns) is still hashed anew."""
+    from world4v2x.data.dataset import source_fingerprint
+
+    f = tmp_path / "000000.pcd"
+    f.write_bytes(b"x" * 100)
+    st = f.stat()
+    a = source_fingerprint(f)
+    assert a == source_fingerprint(f) == source_fingerprint(f, b"x" * 100)  # memo hit: the same value
+    f.write_bytes(b"y" * 100)
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    b = source_fingerprint(f)
+    assert b["size"] == a["size"] == 100 and b["blake2b"] != a["blake2b"]
+    assert b == source_fingerprint(f, b"y" * 100)
+    f.unlink()
+    with pytest.raises(DatasetError, match="000000.pcd: cannot read"):
+        source_fingerprint(f)
+
+
 def test_broken_layouts_name_the_file(handmade):
     scn = handmade / "test" / "2021_08_22_21_41_24"
     (scn / "10" / "000068.pcd").rename(scn / "10" / "x.bak")
@@ -192,6 +229,15 @@ def test_voxelize_caps_and_coords():
     f2, c2, n2 = voxelize(pts, [0, 0, -3, 4, 2, 1], [0.4, 0.4, 4], max_points=32, max_pillars=1)
     assert c2.tolist() == [[0, 0]]  # the densest pillar kept
     assert voxelize(np.zeros((0, 4), np.float32), [0, 0, -3, 4, 2, 1], [0.4, 0.4, 4], 32, 10)[0].shape == (0, 32, 4)
+
+
+def test_voxelize_cell_sort_is_numpys_stable_sort():
+    from world4v2x.data.voxelize import _stable_argsort_cells
+
+    rng = np.random.default_rng(0)
+    for cells, n in ((1, 5), (8192, 3000), (1 << 16, 3000), ((1 << 16) + 1, 3000), (704 * 200, 20000), (1 << 40, 500)):
+        lin = rng.integers(0, cells, n)
+        np.testing.assert_array_equal(_stable_argsort_cells(lin, cells), np.argsort(lin, kind="stable"))
 
 
 def test_collate_contract(handmade):

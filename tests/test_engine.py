@@ -10,7 +10,7 @@ import torch
 
 from world4v2x.config import load_config
 from world4v2x.engine.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
-from world4v2x.engine.train import get_lr, train
+from world4v2x.engine.train import burn_in_frames, get_lr, make_optimizer, train, train_step
 from world4v2x.models import build_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,6 +38,38 @@ def test_resume_is_exact(tiny_data, tmp_path):
     for k in b["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], atol=0, rtol=0, msg=k)
     assert (tmp_path / "a" / "config.yaml").is_file() and any((tmp_path / "a" / "tb").iterdir())
+
+
+def test_train_step_clips_then_takes_the_fused_adam_step(tiny_data):
+    """The trainer's step (also what benchmarks/train_speed.py times): gradients clipped to
+    train.grad_clip, then the fused Adam, which moves the weights as the per-parameter Adam does."""
+    import copy
+
+    from world4v2x.data import ClipDataset, CoopDataset, collate_clips
+    from world4v2x.engine.train import ClipObjective
+
+    cfg = _cfg(tiny_data, "train.grad_clip=0.01")
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    opt = make_optimizer(model, cfg)
+    assert opt.param_groups[0]["fused"] and opt.param_groups[0]["weight_decay"] == cfg.train.weight_decay > 0
+    ref = copy.deepcopy(model)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, foreach=False)
+    clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild, burn_in=burn_in_frames(cfg, model))
+    for g in opt.param_groups + ref_opt.param_groups:
+        g["lr"] = 1e-2  # a visible step
+    before = [p.detach().clone() for p in model.parameters()]
+    terms = train_step(ClipObjective(model, cfg), opt, collate_clips([clips[0]]), model, cfg)
+    assert torch.isfinite(terms["total"])
+    grads = [p.grad for p in model.parameters()]
+    norm = float(torch.sqrt(sum(g.pow(2).sum() for g in grads if g is not None)))
+    assert norm == pytest.approx(0.01, rel=1e-3)  # the loss's gradient is far larger: clipped to 0.01
+    for p, q in zip(model.parameters(), ref.parameters()):
+        q.grad = None if p.grad is None else p.grad.clone()
+    ref_opt.step()
+    for (name, p), q in zip(model.named_parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, atol=1e-6, rtol=1e-5, msg=name)
+    assert sum(not torch.equal(p, b) for p, b in zip(model.parameters(), before)) > len(before) // 2  # it stepped
 
 
 def test_interrupted_checkpoint_write_keeps_previous(tiny_data, tmp_path, monkeypatch):

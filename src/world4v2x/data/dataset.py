@@ -14,8 +14,10 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 import zlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,12 +142,39 @@ _REQUIRED = ("lidar_pose", "vehicles")
 
 
 def source_fingerprint(path: Path, data: bytes | None = None) -> dict:
-    """Size and BLAKE2b content hash of a source file: what a cache must match to be trusted."""
-    if data is None:
-        try:
-            data = Path(path).read_bytes()
-        except OSError as exc:
-            raise DatasetError(f"{path}: cannot read: {exc}") from exc
+    """Size and BLAKE2b content hash of a source file: what a cache must match to be trusted.
+
+    Without ``data`` the file is read and hashed once per process and version of the file: the
+    hash is kept under the file's identity and status (device, inode, size, modification and
+    status-change times in ns; any write changes the status-change time), so a training that
+    loads every frame many times hashes each source once, and a rewritten source is hashed anew."""
+    if data is not None:
+        return _fingerprint(data)
+    path = Path(path)
+    try:
+        key = _stat_key(path)
+        fp = _FINGERPRINTS.get(key)
+        if fp is None:
+            data = path.read_bytes()
+            fp = _fingerprint(data)
+            if _stat_key(path) == key and len(data) == key[3]:  # unchanged while it was read
+                if len(_FINGERPRINTS) >= 200_000:
+                    _FINGERPRINTS.clear()
+                _FINGERPRINTS[key] = fp
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc}") from exc
+    return dict(fp)
+
+
+_FINGERPRINTS: dict = {}  # _stat_key(path) -> fingerprint, this process's hashes of unchanged files
+
+
+def _stat_key(path: Path) -> tuple:
+    st = os.stat(path)
+    return (str(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def _fingerprint(data: bytes) -> dict:
     return {"size": len(data), "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
 
 
@@ -170,10 +199,10 @@ def _check_meta(meta, path: Path) -> dict:
             if not (isinstance(v[k], list) and len(v[k]) == 3):
                 raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers")
             try:
-                arr = np.asarray(v[k], dtype=np.float64)
+                finite = all(math.isfinite(float(e)) for e in v[k])
             except (TypeError, ValueError):
                 raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers, got {v[k]!r}") from None
-            if not np.isfinite(arr).all():
+            if not finite:
                 raise DatasetError(f"{path}: vehicle {vid} '{k}' holds NaN or infinite values")
         if not all(float(e) > 0 for e in v["extent"]):
             raise DatasetError(f"{path}: vehicle {vid} 'extent' must be positive half-sizes, got {v['extent']}")
@@ -197,10 +226,6 @@ def load_meta(path: Path, use_cache: bool = True) -> dict:
 
     The cache is used only when the yaml's size and content hash equal those recorded in it at
     ``prepare`` time (a stale or foreign cache is ignored, whatever its modification time)."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from exc
     cache = path.with_suffix(".json")
     if use_cache and cache.is_file():
         try:
@@ -208,8 +233,12 @@ def load_meta(path: Path, use_cache: bool = True) -> dict:
                 cached = json.load(fh)
         except (OSError, ValueError):
             cached = None  # unreadable cache: the source decides
-        if isinstance(cached, dict) and cached.pop(CACHE_KEY, None) == source_fingerprint(path, raw):
+        if isinstance(cached, dict) and cached.pop(CACHE_KEY, None) == source_fingerprint(path):
             return _check_meta(cached, cache)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc}") from exc
     try:
         meta = yaml.load(raw, Loader=_Loader)
     except yaml.YAMLError as exc:
@@ -391,13 +420,32 @@ class CoopDataset:
         self.stats = {"no_neighbour": 0, "empty_cloud": 0, "dropped_messages": 0}
         self._warned_rsu_ego: set = set()
         self._world: dict = {}
+        self._metas: OrderedDict = OrderedDict()  # the last frame yamls read (``_meta``)
 
     def __repr__(self) -> str:
         n = sum(len(s) for s in self.scenarios)
         return f"CoopDataset({self.root}/{self.split}: {len(self.scenarios)} scenarios, {n} frames)"
 
     def _meta(self, scn: Scenario, agent: int, t: int) -> dict:
-        return load_meta(scn.frame_path(agent, t, ".yaml"), self.data.use_cache)
+        """``load_meta`` of one agent-frame (read-only for the callers), kept for the last
+        frames read: a sample reads every agent's yaml, the delayed ones and the ego's previous
+        one, and the next frames of a clip read most of them again. Kept under the status of the
+        yaml and of its cache (``_stat_key``), so an edited file is read anew."""
+        path = scn.frame_path(agent, t, ".yaml")
+        cache = path.with_suffix(".json")
+        try:
+            key = (_stat_key(path), _stat_key(cache) if self.data.use_cache and cache.is_file() else None)
+        except OSError:
+            return load_meta(path, self.data.use_cache)  # its own clear error
+        meta = self._metas.get(key)
+        if meta is None:
+            meta = load_meta(path, self.data.use_cache)
+            self._metas[key] = meta
+            if len(self._metas) > 512:
+                self._metas.popitem(last=False)
+        else:
+            self._metas.move_to_end(key)
+        return meta
 
     def _points(self, scn: Scenario, agent: int, t: int) -> np.ndarray:
         path = scn.frame_path(agent, t, ".pcd")

@@ -22,15 +22,16 @@ def voxelize(points: np.ndarray, lidar_range, voxel_size, max_points: int, max_p
         (pts[:, 0] >= r[0]) & (pts[:, 0] < r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] < r[4])
         & (pts[:, 2] >= r[2]) & (pts[:, 2] < r[5])
     )
-    pts = pts[keep]
-    if rng is not None and len(pts):
-        pts = pts[rng.permutation(len(pts))]
+    idx = np.flatnonzero(keep)
+    if rng is not None and len(idx):
+        idx = idx[rng.permutation(len(idx))]
+    pts = pts[idx]  # the crop (and the shuffle) in one gather
     if len(pts) == 0:
         return np.zeros((0, max_points, 4), np.float32), np.zeros((0, 2), np.int64), np.zeros((0,), np.int64)
     ix = np.clip(((pts[:, 0] - r[0]) / v[0]).astype(np.int64), 0, nx - 1)
     iy = np.clip(((pts[:, 1] - r[1]) / v[1]).astype(np.int64), 0, ny - 1)
     lin = iy * nx + ix
-    order = np.argsort(lin, kind="stable")
+    order = _stable_argsort_cells(lin, nx * ny)
     lin_s = lin[order]
     # pillars from the one sort (np.unique would sort again)
     start = np.flatnonzero(np.r_[True, lin_s[1:] != lin_s[:-1]])
@@ -49,7 +50,23 @@ def voxelize(points: np.ndarray, lidar_range, voxel_size, max_points: int, max_p
     else:
         new_pillar = pillar_of
     ok = (rank < max_points) & (new_pillar >= 0)
-    feats = np.zeros((len(uniq), max_points, 4), np.float32)
-    feats[new_pillar[ok], rank[ok]] = pts[order[ok]]
+    feats = np.zeros((len(uniq) * max_points, 4), np.float32)
+    feats[new_pillar[ok] * max_points + rank[ok]] = pts[order[ok]]  # one flat index: a faster fill
+    feats = feats.reshape(len(uniq), max_points, 4)
     coords = np.stack([uniq // nx, uniq % nx], axis=1).astype(np.int64)
     return feats, coords, np.minimum(counts, max_points).astype(np.int64)
+
+
+def _stable_argsort_cells(lin: np.ndarray, cells: int) -> np.ndarray:
+    """``np.argsort(lin, kind="stable")`` for cell indices in [0, cells): NumPy's stable sort of
+    16-bit keys is a radix sort (about 10x its sort of int64 keys), so the keys go as 16-bit
+    digits, one stable pass per digit from the lowest (an LSD radix sort; the same order)."""
+    if cells <= 1 << 16:
+        return np.argsort(lin.astype(np.uint16), kind="stable")
+    order = np.arange(len(lin))
+    shift = 0
+    while (cells - 1) >> shift:
+        digit = ((lin[order] >> shift) & 0xFFFF).astype(np.uint16)
+        order = order[np.argsort(digit, kind="stable")]
+        shift += 16
+    return order

@@ -107,6 +107,29 @@ class ClipObjective(nn.Module):
         return terms
 
 
+def make_optimizer(model: nn.Module, cfg: Config) -> torch.optim.Optimizer:
+    """Adam over every parameter, with ``train.lr`` and ``train.weight_decay``. The fused
+    implementation (one kernel over all parameters, on CPUs and GPUs) where every parameter is a
+    float tensor on one CPU or CUDA device; the per-parameter loop otherwise."""
+    params = list(model.parameters())
+    devs = {p.device.type for p in params}
+    fused = len(devs) == 1 and devs <= {"cpu", "cuda"} and all(p.is_floating_point() for p in params)
+    return torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, fused=fused or None)
+
+
+def train_step(runner: nn.Module, opt: torch.optim.Optimizer, steps: list, model: nn.Module, cfg: Config) -> dict:
+    """One optimiser step on one batch of clips: the clip loss, backward, gradient clipping
+    (``train.grad_clip``), Adam. Returns the loss terms. The trainer and the training benchmark
+    both run this, so the benchmark times the trainer's own step."""
+    terms = runner(steps)
+    opt.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    if cfg.train.grad_clip > 0:
+        nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+    opt.step()
+    return terms
+
+
 def _dist_setup():
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
@@ -165,7 +188,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     to_memory_format(model, cfg, device)
     log.info("precision %s on %s", describe_precision(cfg.compute.precision, device), device)
     objective = ClipObjective(model, cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    opt = make_optimizer(model, cfg)
     step, best = 0, None
     if resume:
         ck = load_checkpoint(resume, map_location=device, prefer="latest")
@@ -221,12 +244,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
             for g in opt.param_groups:
                 g["lr"] = get_lr(step, total, cfg)
             model.train()
-            terms = runner(steps)
-            opt.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            if cfg.train.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-            opt.step()
+            terms = train_step(runner, opt, steps, model, cfg)
             step += 1
             last_loss = float(terms["total"].detach())
             if rank == 0:
