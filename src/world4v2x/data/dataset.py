@@ -146,7 +146,8 @@ def source_fingerprint(path: Path, data: bytes | None = None) -> dict:
 
     Without ``data`` the file is read and hashed once per process and version of the file: the
     hash is kept under the file's identity and status (device, inode, size, modification and
-    status-change times in ns; any write changes the status-change time), so a training that
+    status-change times in ns; a write changes the status-change time, to the file system's
+    time resolution, and cannot set it back), so a training that
     loads every frame many times hashes each source once, and a rewritten source is hashed anew."""
     if data is not None:
         return _fingerprint(data)
