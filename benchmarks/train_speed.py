@@ -76,11 +76,13 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
             return terms
     opt = (make_optimizer(model, cfg) if make_optimizer is not None
            else torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay))
+    base = CoopDataset(cfg.data, cfg.wild, "train")
     try:
         from world4v2x.engine.train import burn_in_frames
-        clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild, burn_in=burn_in_frames(cfg, model))
     except ImportError:  # a checkout from before the burn-in
-        clips = ClipDataset(CoopDataset(cfg.data, cfg.wild, "train"), cfg, cfg.wild)
+        clips = ClipDataset(base, cfg, cfg.wild)
+    else:
+        clips = ClipDataset(base, cfg, cfg.wild, burn_in=burn_in_frames(cfg, model))
     b = cfg.train.batch_size
     order = [list(range(i, i + b)) for i in range(0, len(clips) - b + 1, b)][: steps + warmup]
     loader = torch.utils.data.DataLoader(clips, batch_sampler=order, collate_fn=collate_clips,

@@ -175,6 +175,14 @@ def _stat_key(path: Path) -> tuple:
     return (str(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
+def _stat_key_if_any(path: Path) -> tuple | None:
+    """``_stat_key`` of a file that may not exist (None then)."""
+    try:
+        return _stat_key(path)
+    except FileNotFoundError:
+        return None
+
+
 def _fingerprint(data: bytes) -> dict:
     return {"size": len(data), "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
 
@@ -433,9 +441,8 @@ class CoopDataset:
         one, and the next frames of a clip read most of them again. Kept under the status of the
         yaml and of its cache (``_stat_key``), so an edited file is read anew."""
         path = scn.frame_path(agent, t, ".yaml")
-        cache = path.with_suffix(".json")
         try:
-            key = (_stat_key(path), _stat_key(cache) if self.data.use_cache and cache.is_file() else None)
+            key = (_stat_key(path), _stat_key_if_any(path.with_suffix(".json")) if self.data.use_cache else None)
         except OSError:
             return load_meta(path, self.data.use_cache)  # its own clear error
         meta = self._metas.get(key)
