@@ -96,7 +96,7 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
 
     cfg_name, agents, pillars = PRESETS[preset]
     from world4v2x.engine.train import to_memory_format
-    from world4v2x.precision import autocast, describe, use_bf16
+    from world4v2x.precision import autocast, describe, use_bf16, use_channels_last
 
     from world4v2x.eval import frame_bytes
 
@@ -131,12 +131,13 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     ego = b.pillar_coords[:, 0] == 0
     ego_enc = []
     bf16 = use_bf16(cfg.compute.precision, dev)
+    cl = use_channels_last(cfg.compute.channels_last, cfg.compute.precision, dev)
     with torch.no_grad(), autocast(bf16, dev):
         for _ in range(max(3, reps)):
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-            model.encoder(b.pillars[ego], b.pillar_counts[ego], b.pillar_coords[ego], 1, channels_last=bf16 and cfg.compute.channels_last)
+            model.encoder(b.pillars[ego], b.pillar_counts[ego], b.pillar_coords[ego], 1, channels_last=cl)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             ego_enc.append(1000.0 * (time.perf_counter() - t0))
@@ -160,13 +161,13 @@ def _reference_child(cfg, agents, pillars, dev, reps, threads, precision) -> dic
     import torch
 
     from opencood_ref import OpenCOODAttFuseRef
-    from world4v2x.precision import autocast, describe, use_bf16
+    from world4v2x.precision import autocast, describe, use_bf16, use_channels_last
 
     nx, ny, _ = cfg.grid_size
     model = OpenCOODAttFuseRef(nx=nx, ny=ny, voxel=tuple(cfg.data.voxel_size), origin=tuple(cfg.data.lidar_range[:3]))
     model = model.to(dev).eval()
     bf16 = use_bf16(precision, dev)
-    if bf16:
+    if use_channels_last(cfg.compute.channels_last, precision, dev):  # the layout rule our models run by
         model = model.to(memory_format=torch.channels_last)
     frames = [synthetic_batch(cfg, agents, pillars, f, dev) for f in range(reps + 1)]
     totals = []

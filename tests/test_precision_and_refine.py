@@ -1,6 +1,8 @@
 """bf16 / fp32 agreement, the pillar net's scatter form, the CDR levers and the warm start."""
 
 import dataclasses
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,6 +43,26 @@ def test_auto_precision_follows_the_hardware(monkeypatch):
     assert precision.use_bf16("auto", cpu)
     with pytest.raises(ValueError, match="precision must be one of"):
         precision.use_bf16("fp16", cpu)
+
+
+def test_forced_bf16_without_fast_bf16_warns_once(monkeypatch, caplog):
+    """bf16 asked for on a CPU without fast bf16 still runs in bf16 (the user's choice), but says
+    once that it is slow there and that ``auto`` would pick fp32; ``auto`` and fp32 say nothing."""
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(precision, "_WARNED_SLOW", set())
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: False)
+    with caplog.at_level("WARNING", logger=precision.__name__):
+        assert not precision.use_bf16("auto", cpu) and not precision.use_bf16("fp32", cpu)
+        assert not caplog.records
+        assert precision.use_bf16("bf16", cpu) and precision.use_bf16("bf16", cpu)
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 1 and "amx_bf16" in warned[0] and "auto picks fp32" in warned[0]
+    monkeypatch.setattr(precision, "_WARNED_SLOW", set())
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger=precision.__name__):
+        assert precision.use_bf16("bf16", cpu)
+    assert not caplog.records
 
 
 def test_bf16_agrees_with_fp32(cfg_of, steps):
@@ -233,3 +255,28 @@ def test_simulate_writes_only_the_asked_splits(tmp_path):
     with pytest.raises(ValueError, match="unknown split"):
         simulate_dataset(tmp_path / "e", "tiny", splits=["tset"], progress=False)
     np.testing.assert_equal(len(res), 1)
+
+
+def test_benchmark_json_records_the_machine(tmp_path, capsys):
+    """Every benchmark's JSON says which CPU (model, the flags that pick the conv kernels) and
+    what ``auto`` resolved to: figures from an AVX2 and an AMX machine must not be compared."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("bench_common", Path(__file__).resolve().parents[1] / "benchmarks" / "_common.py")
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("processor\t: 0\nmodel name\t: Fake CPU 9000\nflags\t\t: fpu sse avx2 amx_bf16 avx512f\n\n"
+                    "processor\t: 1\nmodel name\t: Fake CPU 9000\nflags\t\t: fpu sse avx2 amx_bf16 avx512f\n")
+    info = common.machine_info(str(fake))
+    assert info["cpu"] == "Fake CPU 9000" and info["cpu_flags"] == ["avx2", "avx512f", "amx_bf16"]
+    assert info["cpu_auto_precision"] in ("fp32", "bf16") and info["torch"] == torch.__version__
+    assert "Fake CPU 9000" in common.machine_line(info) and "amx_bf16" in common.machine_line(info)
+    assert common.machine_info(str(tmp_path / "missing"))["cpu_flags"] == []
+    common.write_json(tmp_path / "b.json", {"rows": [1]})
+    got = json.loads((tmp_path / "b.json").read_text())
+    assert got["rows"] == [1] and got["machine"]["logical_cpus"] == os.cpu_count()
+    common.write_json(tmp_path / "l.json", [1, 2])  # a list stays a list
+    assert json.loads((tmp_path / "l.json").read_text()) == [1, 2]
+    assert "machine:" in capsys.readouterr().out

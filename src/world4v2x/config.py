@@ -151,7 +151,7 @@ class ComputeConfig:
 
     # fp32 | bf16 | auto (bf16 where the CPU has AMX/AVX512-BF16 or the GPU is Ampere or newer)
     precision: Literal["fp32", "bf16", "auto"] = "auto"
-    # channels-last memory layout for the conv stages when running in bf16
+    # channels-last memory layout for the conv stages: on a CPU in fp32 and bf16, on a GPU in bf16
     channels_last: bool = True
 
 

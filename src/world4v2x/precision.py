@@ -1,7 +1,7 @@
 """Numerical precision of the network stages: ``fp32``, ``bf16`` or ``auto``.
 
-``bf16`` runs the convolution / linear stages under ``torch.autocast`` (bfloat16), the layout
-``channels_last`` where it pays; what is numerically sensitive stays fp32 and is computed outside
+``bf16`` runs the convolution / linear stages under ``torch.autocast`` (bfloat16); the layout is
+``channels_last`` where it pays (``use_channels_last``); what is numerically sensitive stays fp32 and is computed outside
 the autocast region by the callers: the SOM normalisation, the BEV warps, the DDIM arithmetic of
 eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only where the hardware runs
 it fast, detected at run time for the device the inputs live on:
@@ -59,10 +59,38 @@ def use_bf16(precision: str, device: torch.device) -> bool:
     else:
         fast = False
     if precision == "bf16":
-        if not fast:
-            log.debug("bf16 requested on %s without fast bf16 support: running it anyway", device)
+        if not fast and device.type in ("cpu", "cuda"):
+            _warn_slow_bf16(device.type)
         return device.type in ("cpu", "cuda")
     return fast
+
+
+_WARNED_SLOW: set = set()
+
+
+def _warn_slow_bf16(kind: str) -> None:
+    """Once per device kind: bf16 was asked for where the hardware has no fast bf16. On a CPU
+    without AMX-BF16 / AVX512-BF16 (an AVX2 one) PyTorch's bf16 convolutions leave oneDNN for a
+    slow reference path: a demo training step measured 9.6x slower than in fp32
+    (12.8 against 1.3 s, `benchmarks/train_speed.py --config demo_coarse --precisions fp32 bf16`)."""
+    if kind in _WARNED_SLOW:
+        return
+    _WARNED_SLOW.add(kind)
+    what = ("this CPU has no amx_bf16 / avx512_bf16 instructions, so bf16 convolutions run on a slow "
+            "reference path (a training step measured about 10x slower than in fp32)" if kind == "cpu"
+            else "this GPU has no fast bf16 (compute capability below 8.0)")
+    log.warning("compute.precision=bf16 on %s: %s; compute.precision=auto picks fp32 here", kind, what)
+
+
+def use_channels_last(channels_last: bool, precision: str, device: torch.device) -> bool:
+    """Whether the conv stages run channels-last (``compute.channels_last``): on a CPU in either
+    precision (oneDNN's native layout: the BEV canvas, filled as (rows, H, W, C), goes in as it is,
+    and the convolutions skip their layout reorders; measured 1.3x on top of bf16 on an AMX CPU,
+    and 1.15x on the full-grid fp32 encoder of an AVX2 CPU), on a GPU only in bf16 (fp32 there
+    is unmeasured)."""
+    if not channels_last:
+        return False
+    return device.type == "cpu" or use_bf16(precision, device)
 
 
 def describe(precision: str, device: torch.device) -> str:

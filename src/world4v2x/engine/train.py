@@ -23,7 +23,7 @@ from ..losses import detection_loss
 from ..models import build_model
 from ..models.heads import batch_targets
 from ..precision import describe as describe_precision
-from ..precision import autocast, full_precision, use_bf16
+from ..precision import autocast, full_precision, use_bf16, use_channels_last
 from .checkpoint import CheckpointError, init_from_checkpoint, load_checkpoint, load_model_state, save_checkpoint
 from .evaluate import results_dict, run_stream, wild_for, describe_model, write_json
 
@@ -146,8 +146,8 @@ def _dist_setup():
 
 
 def to_memory_format(model: nn.Module, cfg: Config, device: torch.device) -> nn.Module:
-    """Channels-last conv weights when the model runs in bf16 with ``compute.channels_last``."""
-    if cfg.compute.channels_last and use_bf16(cfg.compute.precision, device):
+    """Channels-last conv weights where the conv stages run channels-last (``use_channels_last``)."""
+    if use_channels_last(cfg.compute.channels_last, cfg.compute.precision, device):
         model.to(memory_format=torch.channels_last)
     return model
 

@@ -22,7 +22,7 @@ from ..config import Config
 from ..geometry.boxes import transform_boxes_torch
 from ..geometry.warp import warp_bev, warp_with_validity
 from ..interfaces import CoopBatch, Message, split_by_agent
-from ..precision import autocast, full_precision, use_bf16
+from ..precision import autocast, full_precision, use_bf16, use_channels_last
 from .comm import CommContext, build_comm
 from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
@@ -180,7 +180,7 @@ class World4V2X(nn.Module):
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
         with self.timer("encoder"):
             x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
-                             channels_last=bf16 and self.channels_last).float()
+                             channels_last=use_channels_last(self.channels_last, self.precision, batch.pillars.device)).float()
         if self.stateful:
             with fp32():
                 state = self._prepare_state(state, batch, x)
@@ -403,7 +403,7 @@ class World4V2X(nn.Module):
         then runs the one NMS across agents."""
         rows = int(batch.record_len.sum())
         x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
-                         channels_last=bf16 and self.channels_last).float()
+                         channels_last=use_channels_last(self.channels_last, self.precision, batch.pillars.device)).float()
         x, m, _ = self.som(x)
         maps = {k: v.float() for k, v in self.head(x).items()}
         dets = decode_boxes(maps, self.grid, self.top_k)
