@@ -16,6 +16,11 @@ OpenCOOD's reference backbone, 5 agents with about 16k pillars each; (b) ``demo`
 frame, the whole scene with every agent's encoder), ego_side_ms (the ego's own encoder plus
 communication, fusion, TCE, CDR and head: what the ego waits for when every agent encodes its own
 cloud), peak_rss_mb, params and stages_ms (medians).
+
+``world4v2x_nchw`` and ``opencood_attfuse_ref_nchw`` (by name only) run the conv stages in the
+contiguous NCHW layout instead of channels-last (``compute.channels_last``), for the layout's own
+share of a comparison: ``--preset opv2v --precisions fp32 --variants
+world4v2x,world4v2x_nchw,opencood_attfuse_ref,opencood_attfuse_ref_nchw``.
 """
 
 from __future__ import annotations
@@ -46,8 +51,13 @@ VARIANTS = {
 # the comparison methods: a shipped config per preset instead of overrides
 METHODS = ("late", "early", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
 VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
-# OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py)
+# OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py),
+# in the layout our models run by (``precision.use_channels_last``)
 VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}
+# the layout question, asked only by name (not in the default list): World4V2X and the AttFuse
+# graph with contiguous NCHW conv stages, the layout OpenCOOD as released runs in
+VARIANTS["world4v2x_nchw"] = ["compute.channels_last=false"]
+VARIANTS["opencood_attfuse_ref_nchw"] = {"opv2v": "opv2v_maxfuse"}
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 
 
@@ -106,7 +116,9 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     else:
         cfg = load_config(cfg_name, [*var, f"compute.precision={precision}"])
     dev = torch.device(device)
-    if variant == "opencood_attfuse_ref":
+    if variant.startswith("opencood_attfuse_ref"):
+        if variant.endswith("_nchw"):
+            cfg.compute.channels_last = False
         return _reference_child(cfg, agents, pillars, dev, reps, threads, precision)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
     frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
@@ -205,7 +217,13 @@ def main() -> int:
         print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions)))
         return 0
     res = {}
-    names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items() if not isinstance(d, dict) or a.preset in d]
+    names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items()
+                                                      if (not isinstance(d, dict) or a.preset in d) and not v.endswith("_nchw")]
+    unknown = [v for v in names if v not in VARIANTS or (isinstance(VARIANTS[v], dict) and a.preset not in VARIANTS[v])]
+    if unknown:
+        print(f"unknown variant(s) for preset {a.preset}: {', '.join(unknown)}; known: "
+              f"{', '.join(v for v, d in VARIANTS.items() if not isinstance(d, dict) or a.preset in d)}", file=sys.stderr)
+        return 2
     for v in names:
         for prec in a.precisions.split(","):
             r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),

@@ -8,7 +8,10 @@
         --baseline-data /tmp/old_data --precisions bf16 --steps 12 --warmup 3 --repeats 3
 
 ``--profile FILE`` runs one variant (the first precision) under ``torch.profiler`` instead and
-writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes.
+writes the operators' table (self CPU time, top 40) to FILE: where a step's time goes, with the
+share of every convolution op (forward and backward), which no change outside the network's
+FLOPs removes. With ``--baseline-src`` the baseline's checkout is profiled too (FILE's name +
+``.baseline``), so the two steps' convolution and other time can be put side by side.
 
 ``--repeats`` runs every variant that many times, interleaved, and keeps each one's fastest run
 (a shared CPU's speed drifts between runs; interleaving keeps the comparison fair).
@@ -108,18 +111,31 @@ def child(config: str, data: str, precision: str, steps: int, warmup: int, threa
             times.append(t_end - t_prev)
             t_load.append(t_got - t_prev)
         t_prev = t_end
-    if prof is not None:
-        prof.stop()
-        table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=40)
-        Path(profile).parent.mkdir(parents=True, exist_ok=True)
-        Path(profile).write_text(f"{config} {precision} {steps} steps (+{warmup} warm-up), {threads} threads\n{table}\n")
     n = len(times)
     sec = sum(times) / max(n, 1)
+    conv = None
+    if prof is not None:
+        prof.stop()
+        ka = prof.key_averages()
+        # every convolution op's own time, forward and backward (oneDNN, reference and transposed
+        # paths alike): what no change outside the network's FLOPs can remove
+        self_s = sum(e.self_cpu_time_total for e in ka) / 1e6 / max(n, 1)
+        conv_s = sum(e.self_cpu_time_total for e in ka if _is_conv(e.key)) / 1e6 / max(n, 1)
+        conv = {"conv_self_s_per_step": conv_s, "self_cpu_s_per_step": self_s}
+        table = ka.table(sort_by="self_cpu_time_total", row_limit=40)
+        Path(profile).parent.mkdir(parents=True, exist_ok=True)
+        Path(profile).write_text(f"{config} {precision} {steps} steps (+{warmup} warm-up), {threads} threads; "
+                                 f"{sec:.3f} s/step under the profiler, self CPU {self_s:.3f} s/step, of it convolutions "
+                                 f"(forward + backward) {conv_s:.3f} s/step\n{table}\n")
     return {"precision": precision, "resolved": describe(precision, dev) if describe else "fp32", "device": str(dev), "steps_timed": n,
             "s_per_step": sec, "steps_per_s": 1.0 / sec, "frame_samples_per_s": b * cfg.data.clip_length / sec,
             "load_s_per_step": sum(t_load) / max(n, 1), "batch": b, "clip_length": cfg.data.clip_length,
             "threads": threads, "config": config, "overrides": overrides,
-            "final_loss": float(terms["total"].detach())}
+            "final_loss": float(terms["total"].detach()), **(conv or {})}
+
+
+def _is_conv(op: str) -> bool:
+    return any(k in op for k in ("convolution", "conv2d", "conv_transpose", "conv_depthwise")) and not op.startswith("autograd::")
 
 
 def main() -> None:
@@ -142,16 +158,36 @@ def main() -> None:
     ap.add_argument("--baseline-data", default=None,
                     help="the dataset for the baseline (default --data): a copy prepared by the baseline's own code, "
                          "whose cache format may differ (so that neither side reads uncached sources)")
-    ap.add_argument("--profile", default=None, help="write a torch.profiler operator table of the first precision here (no timing table)")
+    ap.add_argument("--profile", default=None,
+                    help="write a torch.profiler operator table of the first precision here, with the step's convolution "
+                         "time (no timing table); with --baseline-src the baseline's table too, as PROFILE's name + .baseline")
     ap.add_argument("--also", action="append", default=[], metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
                     help="one more variant of this checkout in the first precision, with these overrides on top "
                          "(repeatable), e.g. 'no burn-in:train.burn_in_frames=0'")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()
-    if a.child or a.profile:
-        r = child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides, a.profile)
-        print(json.dumps(r) if a.child else f"{r['s_per_step']:.3f} s/step under the profiler; table in {a.profile}")
+    if a.child:
+        print(json.dumps(child(a.config, a.data, a.precisions[0], a.steps, a.warmup, a.threads, a.device, a.overrides, a.profile)))
+        return
+    if a.profile:  # this checkout, and the baseline's checkout into PROFILE's name + .baseline
+        runs = [(a.profile, a.config, a.data, a.precisions[0], None)]
+        if a.baseline_src:
+            pb = Path(a.profile)
+            runs.insert(0, (str(pb.with_name(pb.stem + ".baseline" + pb.suffix)), a.baseline_config or a.config,
+                            a.baseline_data or a.data, a.baseline_precision, a.baseline_src))
+        for path, config, data, prec, src in runs:
+            cmd = [sys.executable, __file__, "--child", "--profile", path, "--config", config, "--data", data,
+                   "--precisions", prec, "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads),
+                   "--device", a.device, *a.overrides]
+            env = dict(os.environ, **({"PYTHONPATH": str(Path(src).resolve())} if src else {}))
+            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if out.returncode:
+                sys.exit(f"profile of {src or 'this checkout'}: {out.stderr[-2000:]}")
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            print(f"{src or 'this checkout'} ({config}, {r['resolved']}): {r['s_per_step']:.3f} s/step under the profiler, "
+                  f"self CPU {r['self_cpu_s_per_step']:.3f} s/step, of it convolutions {r['conv_self_s_per_step']:.3f}; "
+                  f"table in {path}")
         return
     variants = [(f"baseline {a.baseline_src}", a.baseline_precision, a.baseline_src)] if a.baseline_src else []
     variants += [(p, p, None) for p in a.precisions]

@@ -280,3 +280,28 @@ def test_benchmark_json_records_the_machine(tmp_path, capsys):
     common.write_json(tmp_path / "l.json", [1, 2])  # a list stays a list
     assert json.loads((tmp_path / "l.json").read_text()) == [1, 2]
     assert "machine:" in capsys.readouterr().out
+
+
+def test_benchmark_scripts_name_what_they_count(tmp_path):
+    """model_speed refuses an unknown variant with the list of known ones (before starting any
+    child); train_speed's profile counts every convolution op, forward and backward, and nothing else."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    r = subprocess.run([sys.executable, str(bench / "model_speed.py"), "--preset", "demo", "--variants", "world4v2x_nchw,nope"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "unknown variant(s) for preset demo: nope" in r.stderr and "world4v2x_nchw" in r.stderr
+    spec = importlib.util.spec_from_file_location("bench_train_speed", bench / "train_speed.py")
+    ts = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(bench))
+    try:
+        spec.loader.exec_module(ts)
+    finally:
+        sys.path.remove(str(bench))
+    for op in ("aten::convolution_backward", "aten::mkldnn_convolution", "aten::_slow_conv2d_forward",
+               "aten::slow_conv_transpose2d", "aten::_convolution"):
+        assert ts._is_conv(op), op
+    for op in ("aten::copy_", "aten::mm", "autograd::engine::evaluate_function: ConvolutionBackward0", "aten::native_batch_norm"):
+        assert not ts._is_conv(op), op
