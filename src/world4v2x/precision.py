@@ -1,9 +1,9 @@
 """Numerical precision of the network stages: ``fp32``, ``bf16`` or ``auto``.
 
 ``bf16`` runs the convolution / linear stages under ``torch.autocast`` (bfloat16); the layout is
-``channels_last`` where it pays (``use_channels_last``); what is numerically sensitive stays fp32 and is computed outside
-the autocast region by the callers: the SOM normalisation, the BEV warps, the DDIM arithmetic of
-eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only where the hardware runs
+``channels_last`` where it pays (``use_channels_last``); what is numerically sensitive stays fp32
+and is computed outside the autocast region by the callers: the SOM normalisation, the BEV warps,
+the DDIM arithmetic of eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only where the hardware runs
 it fast, detected at run time for the device the inputs live on:
 
 - CPU: the ``amx_bf16`` or ``avx512_bf16`` instruction flags (Linux ``/proc/cpuinfo``); anything
