@@ -194,3 +194,32 @@ def test_paired_bootstrap_exact_and_intervals():
     other = _results({"x": per_a["s0"]})
     with pytest.raises(CompareError, match="different scenarios"):
         paired_bootstrap(a, other)
+
+
+def test_bootstrap_intervals_equal_a_per_order_recomputation():
+    """Both orders come from one concatenation per replicate: the interval of each order equals
+    the one from recomputing that order's AP replicate by replicate, with the same draws."""
+    from world4v2x.eval.ap import ap_from_matches
+    from world4v2x.eval.bootstrap import _draws, paired_bootstrap
+
+    rng = np.random.default_rng(3)
+    per_a, per_b = {}, {}
+    for i in range(5):  # scores interleave across scenarios, so the two orders differ
+        n = int(rng.integers(3, 12))
+        per_a[f"s{i}"] = (np.round(rng.random(n), 6), rng.random(n) < 0.7, n + 1)
+        per_b[f"s{i}"] = (np.round(rng.random(n), 6), rng.random(n) < 0.5, n + 1)
+    names = sorted(per_a)
+    got = paired_bootstrap(_results(per_a), _results(per_b), n_boot=120, seed=4)["ap"]["0.5"]
+
+    def ap(per, idx, order):
+        sc = np.concatenate([per[names[i]][0] for i in idx])
+        tp = np.concatenate([per[names[i]][1] for i in idx])
+        return ap_from_matches(sc, tp[None], sum(per[names[i]][2] for i in idx), (0.5,))["0.5"][order]
+
+    for order in ("global", "local"):
+        d = [ap(per_a, idx, order) - ap(per_b, idx, order) for idx in _draws(5, 120, 4)]
+        lo, hi = np.percentile(d, [2.5, 97.5])
+        full = range(5)
+        assert got[order]["diff"] == pytest.approx(100 * (ap(per_a, full, order) - ap(per_b, full, order)), abs=1e-12)
+        assert got[order]["low"] == pytest.approx(100 * lo, abs=1e-12) and got[order]["high"] == pytest.approx(100 * hi, abs=1e-12)
+    assert got["global"]["diff"] != got["local"]["diff"]

@@ -24,11 +24,16 @@ def _records(per: dict, names: list, thr_index: int):
              int(per[n]["num_gt"])) for n in names]
 
 
-def _ap(recs, idx, order: str) -> float:
+ORDERS = ("global", "local")
+
+
+def _ap(recs, idx) -> np.ndarray:
+    """AP of the multiset ``idx`` of scenarios in both ``ORDERS`` (one concatenation and one call)."""
     sc = np.concatenate([recs[i][0] for i in idx]) if len(idx) else np.zeros(0)
     tp = np.concatenate([recs[i][1] for i in idx]) if len(idx) else np.zeros(0, bool)
     ngt = sum(recs[i][2] for i in idx)
-    return ap_from_matches(sc, tp[None], ngt, (0.5,))["0.5"][order]
+    ap = ap_from_matches(sc, tp[None], ngt, (0.5,))["0.5"]
+    return np.array([ap[o] for o in ORDERS])
 
 
 def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
@@ -56,8 +61,7 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "seeds": len(pairs), "ap": {}}
     for k, t in enumerate(thr):
         recs = [(_records(a["per_scenario"], names, k), _records(b["per_scenario"], names, k)) for a, b in pairs]
-        out["ap"][t] = {order: _pooled_interval(recs, lambda r, idx, o=order: _ap(r, idx, o), draws, level)
-                        for order in ("global", "local")}
+        out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _ap, draws, level)))
     return out
 
 
@@ -66,17 +70,20 @@ def _draws(n: int, n_boot: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
 
 
-def _pooled_interval(recs: list, stat, draws: np.ndarray, level: float) -> dict:
-    """``recs``: per seed (A's records, B's records); ``stat(records, scenario indices)`` a fraction.
-    The seed-mean of A - B on the split and its ``level`` interval over ``draws`` (each replicate
+def _pooled_intervals(recs: list, stat, draws: np.ndarray, level: float) -> list:
+    """``recs``: per seed (A's records, B's records); ``stat(records, scenario indices)`` K
+    fractions at once (an array; the AP in both orders from one concatenation). Per statistic, the
+    seed-mean of A - B on the split and its ``level`` interval over ``draws`` (each replicate
     applied to every seed), in %."""
     full = np.arange(draws.shape[1])
-    a = np.array([stat(ra, full) for ra, _ in recs])
-    b = np.array([stat(rb, full) for _, rb in recs])
-    d = np.array([np.mean([stat(ra, idx) - stat(rb, idx) for ra, rb in recs]) for idx in draws])
-    lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
-    return {"a": 100 * a.mean(), "b": 100 * b.mean(), "diff": 100 * (a - b).mean(), "low": 100 * lo, "high": 100 * hi,
-            "excludes_zero": bool(lo > 0 or hi < 0), "per_seed": [100 * v for v in (a - b)]}
+    a = np.array([np.atleast_1d(stat(ra, full)) for ra, _ in recs])  # (seeds, K)
+    b = np.array([np.atleast_1d(stat(rb, full)) for _, rb in recs])
+    d = np.array([np.mean([np.atleast_1d(stat(ra, idx)) - np.atleast_1d(stat(rb, idx)) for ra, rb in recs], axis=0)
+                  for idx in draws])  # (n_boot, K)
+    lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2], axis=0)
+    return [{"a": 100 * a[:, k].mean(), "b": 100 * b[:, k].mean(), "diff": 100 * (a[:, k] - b[:, k]).mean(),
+             "low": 100 * lo[k], "high": 100 * hi[k], "excludes_zero": bool(lo[k] > 0 or hi[k] < 0),
+             "per_seed": [100 * v for v in (a[:, k] - b[:, k])]} for k in range(a.shape[1])]
 
 
 def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict | None:
@@ -102,7 +109,7 @@ def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float 
         return f / p if p > 0 else 0.0
 
     recs = [(counts(a), counts(b)) for a, b in pairs]
-    return _pooled_interval(recs, rate, _draws(len(names), n_boot, seed), level) | {"scenarios": len(names)}
+    return _pooled_intervals(recs, rate, _draws(len(names), n_boot, seed), level)[0] | {"scenarios": len(names)}
 
 
 def _check_pair(res_a: dict, res_b: dict) -> None:
