@@ -26,7 +26,8 @@ def machine_info(cpuinfo: str = "/proc/cpuinfo") -> dict:
                 break
     except OSError:
         pass
-    info = {"cpu": model or platform.processor() or platform.machine() or "unknown", "cpu_flags": [f for f in _CPU_FLAGS if f in flags], "logical_cpus": os.cpu_count()}
+    info = {"cpu": model or platform.processor() or platform.machine() or "unknown",
+            "cpu_flags": [f for f in _CPU_FLAGS if f in flags], "logical_cpus": os.cpu_count()}
     try:
         import torch
 
