@@ -16,39 +16,27 @@ def machine_info(cpuinfo: str = "/proc/cpuinfo") -> dict:
     PyTorch build, what ``compute.precision=auto`` resolves to on the CPU, and the GPU if any. A
     figure is only comparable with one measured on the same kind of machine (an AVX2 CPU runs
     the same model in fp32 at a fraction of an AMX CPU's bf16 speed)."""
-    model, flags = None, set()
-    try:
-        for line in Path(cpuinfo).read_text().splitlines():
-            if line.startswith("model name") and model is None:
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
+    import torch
+
+    from world4v2x.precision import cpu_info, describe
+
+    model, flags = cpu_info(cpuinfo)
     info = {"cpu": model or platform.processor() or platform.machine() or "unknown",
-            "cpu_flags": [f for f in _CPU_FLAGS if f in flags], "logical_cpus": os.cpu_count()}
-    try:
-        import torch
-
-        from world4v2x.precision import describe
-
-        info.update(torch=torch.__version__, torch_cpu_capability=torch.backends.cpu.get_cpu_capability(),
-                    cpu_auto_precision=describe("auto", torch.device("cpu")), torch_threads=torch.get_num_threads())
-        if torch.cuda.is_available():
-            info["gpu"] = torch.cuda.get_device_name(0)
-    except ImportError:  # a checkout without the precision module, or no torch
-        pass
+            "cpu_flags": [f for f in _CPU_FLAGS if f in flags], "logical_cpus": os.cpu_count(),
+            "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_auto_precision": describe("auto", torch.device("cpu")), "torch_threads": torch.get_num_threads()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
     return info
 
 
 def machine_line(info: dict | None = None) -> str:
     """One line saying what ``machine_info`` found, printed under a benchmark's table."""
     m = info or machine_info()
-    flags = ", ".join(m.get("cpu_flags", [])) or "none of " + "/".join(_CPU_FLAGS)
-    extra = f", auto precision -> {m['cpu_auto_precision']}" if "cpu_auto_precision" in m else ""
+    flags = ", ".join(m["cpu_flags"]) or "none of " + "/".join(_CPU_FLAGS)
     gpu = f", GPU {m['gpu']}" if "gpu" in m else ""
-    return f"machine: {m['cpu']}, {m['logical_cpus']} logical CPUs ({flags}){extra}, torch {m.get('torch', '?')}{gpu}"
+    return (f"machine: {m['cpu']}, {m['logical_cpus']} logical CPUs ({flags}), auto precision -> "
+            f"{m['cpu_auto_precision']}, torch {m['torch']}{gpu}")
 
 
 def write_json(path, obj) -> None:

@@ -54,10 +54,11 @@ VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
 # OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py),
 # in the layout our models run by (``precision.use_channels_last``)
 VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}
-# the layout question, asked only by name (not in the default list): World4V2X and the AttFuse
-# graph with contiguous NCHW conv stages, the layout OpenCOOD as released runs in
-VARIANTS["world4v2x_nchw"] = ["compute.channels_last=false"]
-VARIANTS["opencood_attfuse_ref_nchw"] = {"opv2v": "opv2v_maxfuse"}
+# the layout question, asked only by name (not in the default list): ``<variant>_nchw`` is the
+# variant with contiguous NCHW conv stages (``compute.channels_last=false``), the layout OpenCOOD
+# as released runs in
+NCHW = "_nchw"
+VARIANTS.update({v + NCHW: VARIANTS[v] for v in ("world4v2x", "opencood_attfuse_ref")})
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 
 
@@ -111,14 +112,13 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     from world4v2x.eval import frame_bytes
 
     var = VARIANTS[variant]
+    over = (["compute.channels_last=false"] if variant.endswith(NCHW) else []) + [f"compute.precision={precision}"]
     if isinstance(var, dict):
-        cfg = load_config(var[preset], [f"compute.precision={precision}"])
+        cfg = load_config(var[preset], over)
     else:
-        cfg = load_config(cfg_name, [*var, f"compute.precision={precision}"])
+        cfg = load_config(cfg_name, [*var, *over])
     dev = torch.device(device)
-    if variant.startswith("opencood_attfuse_ref"):
-        if variant.endswith("_nchw"):
-            cfg.compute.channels_last = False
+    if variant.removesuffix(NCHW) == "opencood_attfuse_ref":
         return _reference_child(cfg, agents, pillars, dev, reps, threads, precision)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
     frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
@@ -218,7 +218,7 @@ def main() -> int:
         return 0
     res = {}
     names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items()
-                                                      if (not isinstance(d, dict) or a.preset in d) and not v.endswith("_nchw")]
+                                                      if (not isinstance(d, dict) or a.preset in d) and not v.endswith(NCHW)]
     unknown = [v for v in names if v not in VARIANTS or (isinstance(VARIANTS[v], dict) and a.preset not in VARIANTS[v])]
     if unknown:
         print(f"unknown variant(s) for preset {a.preset}: {', '.join(unknown)}; known: "

@@ -138,6 +138,19 @@ def _is_conv(op: str) -> bool:
     return any(k in op for k in ("convolution", "conv2d", "conv_transpose", "conv_depthwise")) and not op.startswith("autograd::")
 
 
+def _run_child(a, config: str, data: str, precision: str, src: str | None, extra: list, label: str) -> dict:
+    """One ``--child`` run in its own process (``src``: another checkout's src/ on PYTHONPATH), with
+    the command line's steps, threads, device and overrides plus ``extra``; its result dict."""
+    cmd = [sys.executable, __file__, "--child", "--config", config, "--data", data, "--precisions", precision,
+           "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
+           *a.overrides, *extra]
+    env = dict(os.environ, **({"PYTHONPATH": str(Path(src).resolve())} if src else {}))
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if out.returncode:
+        sys.exit(f"{label}: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="demo")
@@ -177,14 +190,7 @@ def main() -> None:
             runs.insert(0, (str(pb.with_name(pb.stem + ".baseline" + pb.suffix)), a.baseline_config or a.config,
                             a.baseline_data or a.data, a.baseline_precision, a.baseline_src))
         for path, config, data, prec, src in runs:
-            cmd = [sys.executable, __file__, "--child", "--profile", path, "--config", config, "--data", data,
-                   "--precisions", prec, "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads),
-                   "--device", a.device, *a.overrides]
-            env = dict(os.environ, **({"PYTHONPATH": str(Path(src).resolve())} if src else {}))
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if out.returncode:
-                sys.exit(f"profile of {src or 'this checkout'}: {out.stderr[-2000:]}")
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            r = _run_child(a, config, data, prec, src, ["--profile", path], f"profile of {src or 'this checkout'}")
             print(f"{src or 'this checkout'} ({config}, {r['resolved']}): {r['s_per_step']:.3f} s/step under the profiler, "
                   f"self CPU {r['self_cpu_s_per_step']:.3f} s/step, of it convolutions {r['conv_self_s_per_step']:.3f}; "
                   f"table in {path}")
@@ -204,17 +210,8 @@ def main() -> None:
     best: dict = {}
     for _ in range(a.repeats):
         for label, prec, src in variants:
-            cmd = [sys.executable, __file__, "--child", "--config", config_of.get(label, a.config), "--data", data_of.get(label, a.data),
-                   "--precisions", prec,
-                   "--steps", str(a.steps), "--warmup", str(a.warmup), "--threads", str(a.threads), "--device", a.device,
-                   *a.overrides, *extra.get(label, [])]
-            env = dict(os.environ)
-            if src:
-                env["PYTHONPATH"] = str(Path(src).resolve())
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if out.returncode:
-                sys.exit(f"{label}: {out.stderr[-2000:]}")
-            r = json.loads(out.stdout.strip().splitlines()[-1]) | {"precision": label}
+            r = _run_child(a, config_of.get(label, a.config), data_of.get(label, a.data), prec, src,
+                           extra.get(label, []), label) | {"precision": label}
             if label not in best or r["s_per_step"] < best[label]["s_per_step"]:
                 best[label] = r
     rows = [best[label] for label, _, _ in variants]

@@ -3,8 +3,8 @@
 ``bf16`` runs the convolution / linear stages under ``torch.autocast`` (bfloat16); the layout is
 ``channels_last`` where it pays (``use_channels_last``); what is numerically sensitive stays fp32
 and is computed outside the autocast region by the callers: the SOM normalisation, the BEV warps,
-the DDIM arithmetic of eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only where the hardware runs
-it fast, detected at run time for the device the inputs live on:
+the DDIM arithmetic of eq. 8-9, the losses, box decoding, NMS and IoU. ``auto`` picks bf16 only
+where the hardware runs it fast, detected at run time for the device the inputs live on:
 
 - CPU: the ``amx_bf16`` or ``avx512_bf16`` instruction flags (Linux ``/proc/cpuinfo``); anything
   else (or no such file) -> fp32, since bf16 emulated on AVX2 is slower than fp32.
@@ -25,19 +25,27 @@ log = logging.getLogger(__name__)
 PRECISIONS = ("fp32", "bf16", "auto")
 
 
+def cpu_info(cpuinfo: str = "/proc/cpuinfo") -> tuple[str | None, set]:
+    """The first CPU's model name and instruction flags from ``cpuinfo`` (Linux); (None, empty)
+    where there is no such file."""
+    model, flags = None, set()
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return model, flags
+    for line in text.splitlines():
+        if line.startswith("model name") and model is None:
+            model = line.split(":", 1)[1].strip()
+        elif line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            break
+    return model, flags
+
+
 @functools.lru_cache(maxsize=1)
 def cpu_has_fast_bf16() -> bool:
     """True when this CPU advertises AMX-BF16 or AVX512-BF16 (Linux); False otherwise."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-            break
-    return bool({"amx_bf16", "avx512_bf16"} & flags)
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_info()[1])
 
 
 @functools.lru_cache(maxsize=8)
