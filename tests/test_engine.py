@@ -193,6 +193,9 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     bw = res["bandwidth"]["world4v2x"]["points"]
     assert [p["level"] for p in bw] == [0.0, 0.9] and bw[1]["mb_per_frame"] < bw[0]["mb_per_frame"]
     assert set(res["bandwidth"]) == {"world4v2x"} and "AP against communication volume" in text
+    # served from the async runs: 3 visibility runs, the 3 sweeps' default level (200 ms, 0 loss,
+    # 0.2 noise) for 3 models, World4V2X's own bandwidth level 0.0
+    assert res["runs_reused"] == 3 + 3 * 3 + 1 and "13 of the visibility" in text
     for fig in ("fig5_detections.png", "fig6_maps.png", "fig4_pose_noise.png", "sweep_delay.png", "sweep_loss.png"):
         assert (tmp_path / "demo" / fig).stat().st_size > 5000
     # the fine-tuned rows really started from the pre-trained Model 3

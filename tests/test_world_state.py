@@ -147,3 +147,66 @@ def test_sweep_reproduces_the_async_evaluation_at_its_default_level(tiny_data, t
     res = sweep({"m": (model, c, "m.pt")}, tiny_data, "loss", levels=(0.0, 1.0), progress=False)
     plot_sweep(res, "loss", tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 5000
+
+
+def test_kept_runs_serve_visibility_sweeps_and_bandwidth_exactly(tiny_data, tmp_path):
+    """The main job's reuse: the async run relabelled against every vehicle, and served (whole or
+    its first frames) to the sweeps' default level and the bandwidth curve's own level, gives what
+    streaming again gives; any other key is streamed."""
+    from world4v2x.engine.bandwidth import bandwidth_curve
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.engine.demo import load_trained
+    from world4v2x.engine.evaluate import StreamCache, relabel, results_dict, run_stream, wild_for
+    from world4v2x.engine.sweep import sweep
+    from world4v2x.models import build_model
+
+    cfg = _cfg(tiny_data, "post.score_threshold=0.0")
+    ck = tmp_path / "m.pt"
+    save_checkpoint(ck, model=build_model(cfg), cfg=cfg, step=1)
+    model, c, _ = load_trained(ck, data_root=str(tiny_data))
+    w = wild_for(c, "async")
+    run = run_stream(model, c, "test", w, progress=False)
+    n = len(run["frames"])
+    assert n > 4 and any(len(f["pred_boxes"]) for f in run["frames"])
+    cache = StreamCache()
+    cache.put(ck, model, c, "test", w, run)
+
+    def strip(r):
+        return {k: v for k, v in r.items() if k not in ("latency_ms_per_frame", "loader_stats")}
+
+    # visibility: the same detections against data.gt=all, equal to streaming the gt=all config
+    c_all = dataclasses.replace(c, data=dataclasses.replace(c.data, gt="all"))
+    fresh = run_stream(model, c_all, "test", w, progress=False)
+    mine = relabel(run, c_all, w, "test")
+    assert sum(len(f["gt_boxes"]) for f in mine["frames"]) > sum(len(f["gt_boxes"]) for f in run["frames"])
+    for a, b in zip(mine["frames"], fresh["frames"]):
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a if a[k] is not None)
+    assert strip(results_dict(mine, c_all, w, "test", {})) == strip(results_dict(fresh, c_all, w, "test", {}))
+    assert "recall_by_visibility" in results_dict(mine, c_all, w, "test", {})
+    with pytest.raises(ValueError, match="not the stream's"):
+        relabel({**run, "frames": run["frames"][1:]}, c_all, w, "test")
+
+    # sweeps: the default level (the async setting) is served, whole and as its first frames
+    for frames in (0, n // 2):
+        plain = sweep({"m": (model, c, ck)}, tiny_data, "delay", levels=(200.0, 0.0), progress=False, max_frames=frames)
+        hits = cache.hits
+        kept = sweep({"m": (model, c, ck)}, tiny_data, "delay", levels=(200.0, 0.0), progress=False, max_frames=frames,
+                     cache=cache)
+        assert cache.hits == hits + 1 and kept == plain
+    # bandwidth: the checkpoint's own knob value is its evaluated configuration
+    assert c.model.comm.method == "dense" and c.model.som.enabled and c.model.comm.threshold == 0.0
+    plain = bandwidth_curve({"m": ck}, tiny_data, levels={"dense": (0.0, 0.9)}, progress=False, max_frames=n // 2)
+    hits = cache.hits
+    assert bandwidth_curve({"m": ck}, tiny_data, levels={"dense": (0.0, 0.9)}, progress=False, max_frames=n // 2,
+                           cache=cache) == plain and cache.hits == hits + 1
+
+    # other keys are not served: another setting, configuration, checkpoint, split, or more frames than kept
+    assert cache.get(ck, model, c, "test", wild_for(c, "sync")) is None
+    assert cache.get(ck, model, c_all, "test", w) is None
+    assert cache.get(tmp_path / "other.pt", model, c, "test", w) is None
+    assert cache.get(ck, model, c, "validate", w) is None
+    assert cache.get(ck, model, c, "test", w, root=tmp_path) is None
+    short = StreamCache()
+    short.put(ck, model, c, "test", w, run_stream(model, c, "test", w, progress=False, max_frames=2), max_frames=2)
+    assert short.get(ck, model, c, "test", w) is None and short.get(ck, model, c, "test", w, max_frames=3) is None
+    assert [f["frame"] for f in short.get(ck, model, c, "test", w, max_frames=1)["frames"]] == [run["frames"][0]["frame"]]

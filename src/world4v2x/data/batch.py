@@ -48,27 +48,34 @@ def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None =
             for p in points]
 
 
+def ground_truth_arrays(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A sample's ground truth as a FrameInput holds it: boxes (M, 7) float32, ids (M,) int64 and
+    the visibility class (``data.gt: all``) or None."""
+    return sample.gt_boxes.astype(np.float32), sample.gt_ids.astype(np.int64), sample.gt_class
+
+
 def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
     """Voxelises every agent of a sample in its own frame; with ``model.mode: early`` (early
     fusion) the non-ego clouds are first moved into the ego frame with the transmitted poses and
     merged with the ego's, and the sample has one agent: the ego with the union cloud."""
     if cfg.model.mode == "early":
         return _early_frame(sample, cfg, rng)
+    gt, ids, cls = ground_truth_arrays(sample)
     return FrameInput(
         pillars=voxelize_agents([a.points for a in sample.agents], cfg, rng),
         poses=np.stack([a.pose for a in sample.agents]),
         ego_motion=sample.ego_motion,
         delay=np.array([a.delay for a in sample.agents], dtype=np.int64),
         is_rsu=np.array([a.is_rsu for a in sample.agents], dtype=bool),
-        gt_boxes=sample.gt_boxes.astype(np.float32),
-        gt_ids=sample.gt_ids.astype(np.int64),
+        gt_boxes=gt,
+        gt_ids=ids,
         scenario=sample.scenario,
         frame=sample.frame,
         ego_id=sample.ego_id,
         scenario_start=sample.scenario_start,
         seed=sample.seed,
         agent_ids=[a.agent_id for a in sample.agents],
-        gt_class=sample.gt_class,
+        gt_class=cls,
         speed=np.array([a.speed for a in sample.agents], dtype=np.float32),
     )
 
@@ -86,11 +93,12 @@ def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
     poses = np.stack([a.pose for a in sample.agents])
     union, sent = merge_in_ego_frame([a.points for a in sample.agents], poses)
     ego = sample.agents[0]
+    gt, ids, cls = ground_truth_arrays(sample)
     return FrameInput(
         pillars=voxelize_agents([union], cfg, rng), poses=poses[:1], ego_motion=sample.ego_motion,
-        delay=np.zeros(1, np.int64), is_rsu=np.array([ego.is_rsu]), gt_boxes=sample.gt_boxes.astype(np.float32),
-        gt_ids=sample.gt_ids.astype(np.int64), scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
-        scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=sample.gt_class,
+        delay=np.zeros(1, np.int64), is_rsu=np.array([ego.is_rsu]), gt_boxes=gt,
+        gt_ids=ids, scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
+        scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=cls,
         speed=np.array([ego.speed], np.float32), points_sent=sent,
     )
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, results_dict, wild_for, write_json
 
 log = logging.getLogger(__name__)
 
@@ -34,9 +34,12 @@ def has_knob(cfg) -> bool:
 
 
 def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: int = 0, progress: bool = True,
-                    levels: dict | None = None) -> dict:
+                    levels: dict | None = None, cache: StreamCache | None = None) -> dict:
     """``checkpoints``: name -> checkpoint path. Returns {name: {"knob", "points": [{"level",
-    "mb_per_frame", "ap"}]}} for the models that have a knob (the others are skipped)."""
+    "mb_per_frame", "ap"}]}} for the models that have a knob (the others are skipped).
+
+    ``cache``: runs kept by the caller (``StreamCache``); the level a checkpoint was evaluated at
+    (its own knob value: the same configuration) is served from it."""
     from .demo import load_trained
 
     out = {}
@@ -50,8 +53,8 @@ def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: in
         for level in lv:
             model, c, _ = load_trained(ck, [f"{key}={level}"], str(data))
             w = wild_for(c, "async")
-            r = results_dict(run_stream(model, c, split, w, progress=progress, max_frames=max_frames), c, w, split,
-                             describe_model(model, c, ck))
+            run = cached_stream(cache, ck, model, c, split, w, max_frames=max_frames, progress=progress)
+            r = results_dict(run, c, w, split, describe_model(model, c, ck))
             pts.append({"level": float(level), "mb_per_frame": r["communication"]["mean_mb_per_frame"],
                         "log2_bytes": r["communication"]["log2_bytes"], "ap": r["ap"]})
             log.info("%s %s=%g: %.4f MB/frame, AP@0.7 %.2f", name, key, level, pts[-1]["mb_per_frame"],

@@ -14,7 +14,7 @@ from ..config import Config, config_from_dict, config_to_dict, load_config, merg
 from ..eval import ap_table, method_table, visibility_table
 from ..models import build_model
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
-from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, relabel, results_dict, run_stream, wild_for, write_json
 from .train import default_device, to_memory_format, train
 
 log = logging.getLogger(__name__)
@@ -318,6 +318,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
             raise FileNotFoundError(f"{shipped}: no shipped checkpoint of {', '.join(rows)}; run `world4v2x demo --train`")
 
     results, models_sw, vis_rows, maps, fig_cfg = {}, {}, [], None, None
+    cache = StreamCache()  # the async runs serve the visibility figure, the sweeps' and the bandwidth curves' own points
     t = time.time()
     for name, ck in ckpts.items():
         model, cfg, _ = load_trained(ck, data_root=str(data))
@@ -326,6 +327,8 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
         for setting in ("sync", "async"):
             collect = _VisCollector(cfg) if setting == "async" else None
             run = run_stream(model, cfg, "test", wild_for(cfg, setting), progress=progress, keep_outputs=collect)
+            if setting == "async" and name in SWEEP_ROWS + BANDWIDTH_ROWS:
+                cache.put(ck, model, cfg, "test", wild_for(cfg, setting), run)
             results[name][setting] = results_dict(run, cfg, wild_for(cfg, setting), "test", describe_model(model, cfg, ck))
             if collect is not None and name in ("world4v2x", "framewise", "single"):
                 vis_rows.append((name, collect.rows))
@@ -340,23 +343,27 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     has_world = any((p / "world_state.json").is_file() for p in (data / "test").iterdir() if p.is_dir())
     for name, (model, cfg, ck) in models_sw.items():
         if has_world:
+            # the async run against every vehicle as ground truth: the same detections, relabelled
             c_all = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, gt="all"))
             w = wild_for(cfg, "async")
-            visibility[name] = results_dict(run_stream(model, c_all, "test", w, progress=progress), c_all, w, "test", {})
+            run = cached_stream(cache, ck, model, cfg, "test", w, progress=progress)
+            visibility[name] = results_dict(relabel(run, c_all, w, "test"), c_all, w, "test", {})
     from .sweep import SWEEPS, plot_sweep, sweep
 
     for kind in (SWEEPS if sweep_levels is None else sweep_levels):
         levels = None if sweep_levels is None else sweep_levels[kind]
-        sweeps[kind] = sweep(models_sw, data, kind, "test", levels=levels, progress=progress, max_frames=sweep_frames)
+        sweeps[kind] = sweep(models_sw, data, kind, "test", levels=levels, progress=progress, max_frames=sweep_frames,
+                             cache=cache)
         plot_sweep(sweeps[kind], kind, out / f"sweep_{kind}.png")
     curves = {n: [(p["level"], p["ap"]["0.7"]["global"]) for p in pts] for n, pts in sweeps.get("noise", {}).items()}
     from .bandwidth import bandwidth_curve, plot_bandwidth
 
     bandwidth = bandwidth_curve({n: ck for n, ck in ckpts.items() if n in BANDWIDTH_ROWS}, data, "test",
-                                max_frames=sweep_frames, progress=progress, levels=bandwidth_levels)
+                                max_frames=sweep_frames, progress=progress, levels=bandwidth_levels, cache=cache)
     if bandwidth:
         plot_bandwidth(bandwidth, out / "bandwidth.png")
     timings["visibility_and_sweeps_s"] = time.time() - t
+    reused = cache.hits
     # every row against World4V2X, and each World4V2X variant against its own Model 3 control
     done: dict = {}
     references = {n: r for n in results if (r := world4v2x_reference(n, results))}
@@ -377,12 +384,12 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "comparison_reference": references,
                 "comparisons_pairs": {f"{a} - {b}": c for (a, b), c in pair_cmp.items()}, "pose_noise_ap07_global": curves,
                 "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames, "bandwidth": bandwidth,
-                "timings": timings, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
+                "timings": timings, "runs_reused": reused, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
                out / "results.json")
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
     report = _report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
-                     sweep_frames, bandwidth, pair_cmp, references)
+                     sweep_frames, bandwidth, pair_cmp, references, reused)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")
@@ -411,7 +418,7 @@ def _cells(cmp: dict) -> str:
 
 
 def _report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
-            sweep_frames=0, bandwidth=None, pairs=None, references=None) -> str:
+            sweep_frames=0, bandwidth=None, pairs=None, references=None, reused=0) -> str:
     """``references``: row -> the World4V2X row it was compared with (every row of ``comparisons``)."""
     from .bandwidth import bandwidth_table
     from .sweep import sweep_table
@@ -502,5 +509,7 @@ def _report(results, comparisons, curves, timings, ckpts, missing, data, trained
               "- `fig4_pose_noise.png`: AP@0.7 against pose-noise level (the noise sweep)",
               "- `sweep_{delay,loss,noise}.png`: AP@0.7 and AP@0.5 against each sweep's level", "",
               "![fig5](fig5_detections.png)", "", "![fig6](fig6_maps.png)", "", "![fig4](fig4_pose_noise.png)", "",
-              "## Timings (s)", "", *(f"- {k}: {v:.0f}" for k, v in timings.items()), ""]
+              "## Timings (s)", "", *(f"- {k}: {v:.0f}" for k, v in timings.items()), "",
+              f"{reused} of the visibility, sweep and bandwidth runs were the async evaluation's own setting and were "
+              "served from it (the same detections: the stream is deterministic), not streamed again.", ""]
     return "\n".join(lines)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..config import Config, WildConfig
-from ..data import CoopDataset, StreamDataset, collate
+from ..data import CoopDataset, StreamDataset, collate, ground_truth_arrays
 from ..eval import evaluate, frame_bytes, postprocess, summarize_comm, temporal_stability
 from ..models.heads import decode_boxes
 
@@ -69,11 +69,92 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
             torch.cuda.synchronize(dev)
         lat.append(1000.0 * (time.perf_counter() - t0))
         nbytes.append(frame_bytes(out.messages[0]))
-        frames.append({"pred_boxes": boxes, "pred_scores": scores, "gt_boxes": fin.gt_boxes.astype(np.float64),
-                       "gt_ids": fin.gt_ids, "scenario": fin.scenario, "frame": fin.frame, "gt_class": fin.gt_class})
+        frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class),
+                       "scenario": fin.scenario, "frame": fin.frame})
         if keep_outputs is not None:
             keep_outputs(fin, out, boxes, scores)
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
+
+
+def _gt_record(boxes, ids, cls) -> dict:
+    return {"gt_boxes": boxes.astype(np.float64), "gt_ids": ids, "gt_class": cls}
+
+
+def _root(cfg: Config, root) -> str:
+    return str(Path(root if root is not None else cfg.data.root).resolve())
+
+
+class StreamCache:
+    """Streamed runs kept for reuse within one job (the main job streams the same setting for its
+    table, its visibility figure, the sweeps' default points and the bandwidth curves' own levels).
+
+    A run is a function of the weights, the configuration, the split, the wild setting, the data
+    root and the device: the model is reset at the start, the loader is deterministic and every
+    draw is seeded per frame (tested: a run repeated in a fresh model, or cut to its first frames,
+    gives the same boxes bit for bit). So a request whose key equals a kept run's is served by that
+    run, or by its first ``max_frames`` frames, instead of being streamed again. ``source`` names
+    the checkpoint the model was loaded from; the caller keeps one model per source.
+    """
+
+    def __init__(self):
+        self._runs: list[tuple[tuple, Config, WildConfig, dict, bool]] = []
+        self.hits = 0
+
+    @staticmethod
+    def _key(source, model, split: str, root: str) -> tuple:
+        net = model.module if hasattr(model, "module") else model
+        return str(Path(str(source)).resolve()), split, root, str(next(net.parameters()).device)
+
+    def get(self, source, model, cfg: Config, split: str, wild: WildConfig, root=None, max_frames: int = 0) -> dict | None:
+        key = self._key(source, model, split, _root(cfg, root))
+        for k, c, w, run, complete in self._runs:
+            if k != key or c != cfg or w != wild:
+                continue
+            n = len(run["frames"])
+            if max_frames and (complete or n >= max_frames):
+                self.hits += 1
+                return run if n <= max_frames else prefix_run(run, max_frames)
+            if not max_frames and complete:
+                self.hits += 1
+                return run
+        return None
+
+    def put(self, source, model, cfg: Config, split: str, wild: WildConfig, run: dict, root=None, max_frames: int = 0) -> None:
+        complete = not max_frames or len(run["frames"]) < max_frames
+        self._runs.append((self._key(source, model, split, _root(cfg, root)), cfg, wild, run, complete))
+
+
+def prefix_run(run: dict, n: int) -> dict:
+    """The first ``n`` frames of a run: what ``run_stream(..., max_frames=n)`` streams. The loader
+    counters cover the whole run, so they are left out."""
+    return {**run, "frames": run["frames"][:n], "bytes": run["bytes"][:n], "latency_ms": run["latency_ms"][:n],
+            "stats": {"note": f"the first {n} frames of a kept run of {len(run['frames'])}: loader counters not split"}}
+
+
+def cached_stream(cache: StreamCache | None, source, model, cfg: Config, split: str, wild: WildConfig, root=None,
+                  max_frames: int = 0, progress: bool = True) -> dict:
+    """A kept run of ``cache`` with this key, else ``run_stream`` (not kept: the caller puts what
+    it will ask for again)."""
+    if cache is not None and (run := cache.get(source, model, cfg, split, wild, root, max_frames)) is not None:
+        return run
+    return run_stream(model, cfg, split, wild, root=root, max_frames=max_frames, progress=progress)
+
+
+def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> dict:
+    """The run's detections against the ground truth ``cfg.data`` defines (e.g. ``data.gt: all``):
+    the model never sees the ground truth, so only the labels change. Each frame's ground truth
+    is built by the loader's own ``sample`` (no voxelisation); the frames must be the stream's."""
+    base = CoopDataset(cfg.data, wild, split, root=root)
+    items = list(base.stream())
+    if len(run["frames"]) > len(items):
+        raise ValueError(f"relabel: a run of {len(run['frames'])} frames, {base.root}/{split} streams {len(items)}")
+    frames = []
+    for rec, (scn, t, ego) in zip(run["frames"], items):
+        if (rec["scenario"], rec["frame"]) != (scn.name, t):
+            raise ValueError(f"relabel: the run's frame {rec['scenario']}/{rec['frame']} is not the stream's "
+                             f"{scn.name}/{t} ({base.root}/{split})")
+        frames.append({**rec, **_gt_record(*ground_truth_arrays(base.sample(scn, t, ego, wild)))})
+    return {**run, "frames": frames}
 
 
 def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:

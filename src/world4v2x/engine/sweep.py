@@ -16,7 +16,7 @@ import dataclasses
 import logging
 from pathlib import Path
 
-from .evaluate import describe_model, results_dict, run_stream, wild_for, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, results_dict, wild_for, write_json
 
 log = logging.getLogger(__name__)
 
@@ -40,15 +40,18 @@ def wild_at(wild, kind: str, level: float):
 
 
 def sweep(models: dict, data, kind: str, split: str = "test", levels=None, progress: bool = True,
-          max_frames: int = 0) -> dict:
-    """``models``: name -> (model, cfg, source). Returns {name: [{"level", "ap", "num_gt", ...}]}."""
+          max_frames: int = 0, cache: StreamCache | None = None) -> dict:
+    """``models``: name -> (model, cfg, source). Returns {name: [{"level", "ap", "num_gt", ...}]}.
+
+    ``cache``: runs kept by the caller (``StreamCache``); a level whose setting is one already
+    streamed (the default level is the async evaluation) is served from it."""
     levels = tuple(levels) if levels else SWEEPS[kind][0]
     out = {}
     for name, (model, cfg, src) in models.items():
         pts = []
         for lvl in levels:
             w = wild_at(cfg.wild, kind, lvl)
-            run = run_stream(model, cfg, split, w, root=data, progress=progress, max_frames=max_frames)
+            run = cached_stream(cache, src, model, cfg, split, w, root=data, max_frames=max_frames, progress=progress)
             r = results_dict(run, cfg, w, split, describe_model(model, cfg, src))
             pts.append({"level": float(lvl), "ap": r["ap"], "num_gt": r["num_gt"], "delay_frames": w.delay_frames,
                         "flip_rate": r["stability"]["flip_rate"]})
