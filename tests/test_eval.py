@@ -223,3 +223,26 @@ def test_bootstrap_intervals_equal_a_per_order_recomputation():
         assert got[order]["diff"] == pytest.approx(100 * (ap(per_a, full, order) - ap(per_b, full, order)), abs=1e-12)
         assert got[order]["low"] == pytest.approx(100 * lo, abs=1e-12) and got[order]["high"] == pytest.approx(100 * hi, abs=1e-12)
     assert got["global"]["diff"] != got["local"]["diff"]
+
+
+def test_multiset_ap_equals_concatenate_and_sort_bit_for_bit_with_ties():
+    """The bootstrap's sort-free AP of a multiset of scenarios returns the same floats as
+    concatenating the drawn scenarios' records in draw order and ranking them, also when
+    scores tie across and within scenarios with mixed TP / FP flags."""
+    from world4v2x.eval.ap import ap_from_matches
+    from world4v2x.eval.bootstrap import ORDERS, _draws, _MultisetAP
+
+    rng = np.random.default_rng(11)
+    recs = []
+    for i in range(7):
+        n = int(rng.integers(0, 25)) if i else 0  # one scenario without detections
+        recs.append((np.round(rng.random(n) * 20) / 20, rng.random(n) < 0.6, int(rng.integers(0, 30))))
+    ms = _MultisetAP(recs)
+    # the ties this test is about: across scenarios, and inside one scenario
+    assert len(ms.mixed) >= 3 and any(len(f) > 1 for _, _, parts in ms.mixed for f in parts.values())
+    for idx in [*_draws(7, 300, 5), np.array([3, 3, 3, 0, 0, 1, 5]), np.array([0] * 7)]:
+        sc = np.concatenate([recs[i][0] for i in idx])
+        tp = np.concatenate([recs[i][1] for i in idx])
+        ref = ap_from_matches(sc, tp[None], sum(recs[i][2] for i in idx), (0.5,))["0.5"]
+        got = ms(idx)
+        assert [float(v) for v in got] == [ref[o] for o in ORDERS], idx

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ap import ap_from_matches
+from .ap import voc_ap
 
 
 class CompareError(ValueError):
@@ -27,13 +27,53 @@ def _records(per: dict, names: list, thr_index: int):
 ORDERS = ("global", "local")
 
 
-def _ap(recs, idx) -> np.ndarray:
-    """AP of the multiset ``idx`` of scenarios in both ``ORDERS`` (one concatenation and one call)."""
-    sc = np.concatenate([recs[i][0] for i in idx]) if len(idx) else np.zeros(0)
-    tp = np.concatenate([recs[i][1] for i in idx]) if len(idx) else np.zeros(0, bool)
-    ngt = sum(recs[i][2] for i in idx)
-    ap = ap_from_matches(sc, tp[None], ngt, (0.5,))["0.5"]
-    return np.array([ap[o] for o in ORDERS])
+class _MultisetAP:
+    """The AP (both ``ORDERS``) of any multiset of scenarios, from their match records, exactly as
+    ``ap_from_matches`` computes it on the scenarios' records concatenated in the draw's order,
+    without a sort per multiset.
+
+    Local order: the concatenation itself. Global order: the stable sort of the concatenation by
+    score is the one ranking of all the split's detections (sorted once), each repeated as often as
+    its scenario was drawn, except inside a tie of equal scores: there the concatenation's position
+    decides, i.e. the draw order of the scenarios. A tie whose TP flags are all equal ranks to the
+    same flag sequence in any order; only ties mixing TP and FP (a few per split) are laid out in
+    draw order. The flag sequence equals the sorted concatenation's, so ``voc_ap`` returns the
+    same floats (tested against the concatenate-and-sort computation)."""
+
+    def __init__(self, recs):
+        self.tp = [r[1] for r in recs]
+        self.num_gt = np.array([r[2] for r in recs], dtype=np.int64)
+        lens = [len(r[0]) for r in recs]
+        sc = np.concatenate([r[0] for r in recs]) if recs else np.zeros(0)
+        tp = np.concatenate(self.tp) if recs else np.zeros(0, bool)
+        scn = np.repeat(np.arange(len(recs)), lens)
+        o = np.argsort(-sc, kind="stable")
+        self.tp_sorted, self.scn_sorted, ss = tp[o], scn[o], sc[o]
+        bounds = np.r_[0, np.nonzero(ss[1:] != ss[:-1])[0] + 1, len(ss)] if len(ss) else np.zeros(1, np.int64)
+        self.mixed = []  # (first, end, {scenario: its flags in the tie, in its own order})
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if b - a > 1 and self.tp_sorted[a:b].any() and not self.tp_sorted[a:b].all():
+                g, f = self.scn_sorted[a:b], self.tp_sorted[a:b]
+                self.mixed.append((int(a), int(b), {int(i): f[g == i] for i in np.unique(g)}))
+
+    def __call__(self, idx) -> np.ndarray:
+        ngt = int(self.num_gt[idx].sum())
+        local = np.concatenate([self.tp[i] for i in idx]) if len(idx) else np.zeros(0, bool)
+        w = np.bincount(idx, minlength=len(self.tp))[self.scn_sorted]
+        glob = np.repeat(self.tp_sorted, w)
+        if self.mixed:
+            end = np.cumsum(w)
+            for a, _, parts in self.mixed:
+                tie = [parts[i] for i in idx if i in parts]
+                if tie:
+                    at = int(end[a - 1]) if a else 0
+                    glob[at : at + sum(len(t) for t in tie)] = np.concatenate(tie)
+        ap = {"global": voc_ap(glob, ngt), "local": voc_ap(local, ngt)}
+        return np.array([ap[o] for o in ORDERS])
+
+
+def _ap(ms: _MultisetAP, idx) -> np.ndarray:
+    return ms(idx)
 
 
 def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
@@ -60,7 +100,8 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     draws = _draws(len(names), n_boot, seed)
     out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "seeds": len(pairs), "ap": {}}
     for k, t in enumerate(thr):
-        recs = [(_records(a["per_scenario"], names, k), _records(b["per_scenario"], names, k)) for a, b in pairs]
+        recs = [(_MultisetAP(_records(a["per_scenario"], names, k)), _MultisetAP(_records(b["per_scenario"], names, k)))
+                for a, b in pairs]
         out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _ap, draws, level)))
     return out
 
