@@ -36,6 +36,19 @@ def run(cmd, env=None, timeout=900):
     return r, time.time() - t
 
 
+def model_rows(ms: dict, preset: str) -> list[tuple]:
+    """Table rows from ``model_speed.py``'s JSON: one per variant and precision (its ``machine``
+    entry describes the run, not a variant)."""
+    rows = []
+    for k, v in ms.items():
+        if k == "machine":
+            continue
+        rows.append((f"infer {preset} {k}", f"{1000.0 / v['total_ms']:.1f} frames/s", f"{v['total_ms']:.1f} ms scene, "
+                     f"{v['ego_side_ms']:.1f} ms ego-side", f"{v.get('peak_gpu_mb', v['peak_rss_mb']):.0f} MB "
+                     f"{'GPU' if 'peak_gpu_mb' in v else 'RSS'}"))
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda")
@@ -62,10 +75,7 @@ def main() -> int:
     if r.returncode == 0:
         ms = json.loads((Path(tempfile.gettempdir()) / "w4v_gpu_model.json").read_text())
         out["model_speed"] = ms
-        for k, v in ms.items():
-            rows.append((f"infer {preset} {k}", f"{1000.0 / v['total_ms']:.1f} frames/s", f"{v['total_ms']:.1f} ms scene, "
-                         f"{v['ego_side_ms']:.1f} ms ego-side", f"{v.get('peak_gpu_mb', v['peak_rss_mb']):.0f} MB "
-                         f"{'GPU' if 'peak_gpu_mb' in v else 'RSS'}"))
+        rows += model_rows(ms, preset)
     else:
         rows.append(("model_speed", "FAILED", r.stderr.strip().splitlines()[-1] if r.stderr else "", ""))
 

@@ -305,3 +305,24 @@ def test_benchmark_scripts_name_what_they_count(tmp_path):
         assert ts._is_conv(op), op
     for op in ("aten::copy_", "aten::mm", "autograd::engine::evaluate_function: ConvolutionBackward0", "aten::native_batch_norm"):
         assert not ts._is_conv(op), op
+
+
+def test_gpu_check_runs_its_whole_path_on_a_cpu(tmp_path):
+    """The one-script GPU check (run when a GPU is lent, minutes of device time) self-checks on a
+    CPU: every part runs and its table parses what model_speed / train_speed write (a part that
+    fails is reported and the script exits 1; the JSON's ``machine`` entry is not a variant)."""
+    import json
+    import subprocess
+    import sys
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    r = subprocess.run([sys.executable, str(bench / "gpu_check.py"), "--device", "cpu", "--quick", "--json",
+                        str(tmp_path / "g.json")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "FAILED" not in r.stdout
+    for row in ("| infer demo world4v2x (fp32) |", "| infer demo single (bf16) |", "| train tiny (fp32) |",
+                "| DDP torchrun 1 process (gloo) | ok |"):
+        assert row in r.stdout, row
+    got = json.loads((tmp_path / "g.json").read_text())
+    assert "machine" in got and "machine" in got["model_speed"] and got["ddp"]["ok"]
+    assert set(got["train_speed"]) == {"tiny fp32", "tiny bf16"}
