@@ -90,8 +90,8 @@ class StreamCache:
 
     A run is a function of the weights, the configuration, the split, the wild setting, the data
     root and the device: the model is reset at the start, the loader is deterministic and every
-    draw is seeded per frame (tested: a run repeated in a fresh model, or cut to its first frames,
-    gives the same boxes bit for bit). So a request whose key equals a kept run's is served by that
+    draw is seeded per frame (tested on a CPU: a run repeated in a fresh model, or cut to its first
+    frames, gives the same boxes bit for bit). So a request whose key equals a kept run's is served by that
     run, or by its first ``max_frames`` frames, instead of being streamed again. ``source`` names
     the checkpoint the model was loaded from; the caller keeps one model per source.
     """
@@ -143,7 +143,8 @@ def cached_stream(cache: StreamCache | None, source, model, cfg: Config, split: 
 def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> dict:
     """The run's detections against the ground truth ``cfg.data`` defines (e.g. ``data.gt: all``):
     the model never sees the ground truth, so only the labels change. Each frame's ground truth
-    is built by the loader's own ``sample`` (no voxelisation); the frames must be the stream's."""
+    is built by the loader's own ``sample`` (the clouds are read, not voxelised); the run's frames
+    must be the stream's first frames, in its order (checked)."""
     base = CoopDataset(cfg.data, wild, split, root=root)
     items = list(base.stream())
     if len(run["frames"]) > len(items):

@@ -72,10 +72,6 @@ class _MultisetAP:
         return np.array([ap[o] for o in ORDERS])
 
 
-def _ap(ms: _MultisetAP, idx) -> np.ndarray:
-    return ms(idx)
-
-
 def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
     """``res_a``/``res_b``: one setting's results (with ``per_scenario``). Returns, per threshold
     and order, AP of A, AP of B, A - B and its ``level`` interval (AP in %), plus the scenario count."""
@@ -102,7 +98,7 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     for k, t in enumerate(thr):
         recs = [(_MultisetAP(_records(a["per_scenario"], names, k)), _MultisetAP(_records(b["per_scenario"], names, k)))
                 for a, b in pairs]
-        out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _ap, draws, level)))
+        out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level)))
     return out
 
 
