@@ -259,3 +259,40 @@ def test_collate_contract(handmade):
     steps = collate_clips([clips[0], clips[1]])
     assert len(steps) == cfg.data.clip_length and steps[0].scenario_start.all() and not steps[1].scenario_start.any()
     assert steps[0].ego_id == steps[1].ego_id
+
+
+def test_primed_source_hashes_reach_a_forked_loader_worker(tiny_data, monkeypatch):
+    """``prime_for_workers`` hashes the split's sources in the parent; a forked worker inherits
+    them and hashes nothing (here a worker that would hash fails), so each evaluation stream's
+    or training epoch's new worker no longer re-hashes every file it reads."""
+    import multiprocessing
+
+    import torch
+
+    import world4v2x.data.dataset as D
+
+    if multiprocessing.get_start_method() != "fork":
+        pytest.skip("loader workers are not forked on this platform: nothing is inherited, priming is a no-op")
+    cfg = load_config("tiny", [f"data.root={tiny_data}"])
+
+    def forbid_hashing(_):
+        def fail(data):
+            raise RuntimeError("the worker hashed a source file")
+        D._fingerprint = fail
+
+    def stream_in_a_worker():
+        base = CoopDataset(cfg.data, cfg.wild, "test")
+        primed = base.prime_for_workers(1)
+        loader = torch.utils.data.DataLoader(StreamDataset(base, cfg, cfg.wild, max_frames=3), batch_size=None,
+                                             num_workers=1, collate_fn=lambda x: x, worker_init_fn=forbid_hashing)
+        return primed, [f.frame for f in loader]
+
+    monkeypatch.setattr(D, "_FINGERPRINTS", {})
+    primed, frames = stream_in_a_worker()
+    n_files = sum(2 * len(s.agents) * len(s) for s in CoopDataset(cfg.data, cfg.wild, "test").scenarios)
+    assert primed == n_files and frames == [0, 1, 2]
+    assert CoopDataset(cfg.data, cfg.wild, "test").prime_for_workers(0) == 0  # no workers: nothing to do
+    monkeypatch.setattr(D, "_FINGERPRINTS", {})
+    monkeypatch.setattr(CoopDataset, "prime_for_workers", lambda self, n: 0)  # as before: the worker must hash
+    with pytest.raises(RuntimeError, match="hashed a source file"):
+        stream_in_a_worker()

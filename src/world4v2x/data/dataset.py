@@ -15,6 +15,7 @@ import hashlib
 import json
 import logging
 import math
+import multiprocessing
 import os
 import zlib
 from collections import OrderedDict
@@ -434,6 +435,29 @@ class CoopDataset:
     def __repr__(self) -> str:
         n = sum(len(s) for s in self.scenarios)
         return f"CoopDataset({self.root}/{self.split}: {len(self.scenarios)} scenarios, {n} frames)"
+
+    def prime_for_workers(self, num_workers: int) -> int:
+        """Before a DataLoader with ``num_workers`` forked workers: hash every source file of the
+        split (each frame's point cloud and yaml) into this process's fingerprint cache
+        (``source_fingerprint``: once per process and file version), which a worker forked
+        afterwards inherits. Without it each new worker (one per evaluation stream, one per
+        training epoch) hashed again every file it read, about half of a demo frame's loading.
+        Nothing to do without workers, without the cache, or where workers are not forked (they
+        would not inherit it). A file that cannot be read is left to the read (its own error).
+        Returns the files hashed or found in the cache."""
+        if num_workers <= 0 or not self.data.use_cache or multiprocessing.get_start_method() != "fork":
+            return 0
+        n = 0
+        for scn in self.scenarios:
+            for a in scn.agents:
+                for t in range(len(scn)):
+                    for suffix in (".pcd", ".yaml"):
+                        try:
+                            source_fingerprint(scn.frame_path(a, t, suffix))
+                            n += 1
+                        except DatasetError:
+                            pass
+        return n
 
     def _meta(self, scn: Scenario, agent: int, t: int) -> dict:
         """``load_meta`` of one agent-frame (read-only for the callers), kept for the last

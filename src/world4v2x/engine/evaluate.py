@@ -53,6 +53,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
     wild = wild or cfg.wild
     num_workers = cfg.train.num_workers if num_workers is None else num_workers
     base = CoopDataset(cfg.data, wild, split, root=root)
+    base.prime_for_workers(num_workers)
     ds = StreamDataset(base, cfg, wild, max_frames=max_frames)
     dev = next(net.parameters()).device
     loader = torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=num_workers,

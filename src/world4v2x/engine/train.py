@@ -206,6 +206,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         runner = nn.parallel.DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None)
 
     base = CoopDataset(cfg.data, cfg.wild, "train")
+    base.prime_for_workers(cfg.train.num_workers)  # every epoch's worker inherits the source hashes
     burn = burn_in_frames(cfg, model)
     sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if cfg.train.async_finetune_fraction > 0 else cfg.wild,
                              burn_in=burn)
