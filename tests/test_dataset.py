@@ -271,7 +271,7 @@ def test_primed_source_hashes_reach_a_forked_loader_worker(tiny_data, monkeypatc
 
     import world4v2x.data.dataset as D
 
-    if multiprocessing.get_start_method() != "fork":
+    if (multiprocessing.get_start_method(allow_none=True) or multiprocessing.get_all_start_methods()[0]) != "fork":
         pytest.skip("loader workers are not forked on this platform: nothing is inherited, priming is a no-op")
     cfg = load_config("tiny", [f"data.root={tiny_data}"])
 

@@ -445,7 +445,9 @@ class CoopDataset:
         Nothing to do without workers, without the cache, or where workers are not forked (they
         would not inherit it). A file that cannot be read is left to the read (its own error).
         Returns the files hashed or found in the cache."""
-        if num_workers <= 0 or not self.data.use_cache or multiprocessing.get_start_method() != "fork":
+        # the start method in force, or the platform's default (the first listed), without fixing it
+        method = multiprocessing.get_start_method(allow_none=True) or multiprocessing.get_all_start_methods()[0]
+        if num_workers <= 0 or not self.data.use_cache or method != "fork":
             return 0
         n = 0
         for scn in self.scenarios:
