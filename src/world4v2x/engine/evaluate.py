@@ -112,12 +112,9 @@ class StreamCache:
             if k != key or c != cfg or w != wild:
                 continue
             n = len(run["frames"])
-            if max_frames and (complete or n >= max_frames):
+            if complete or (max_frames and n >= max_frames):  # the whole stream, or enough of it
                 self.hits += 1
-                return run if n <= max_frames else prefix_run(run, max_frames)
-            if not max_frames and complete:
-                self.hits += 1
-                return run
+                return prefix_run(run, max_frames) if max_frames and n > max_frames else run
         return None
 
     def put(self, source, model, cfg: Config, split: str, wild: WildConfig, run: dict, root=None, max_frames: int = 0) -> None:
