@@ -174,6 +174,17 @@ def test_unet_denoiser_shapes_and_zero_start():
     assert not torch.allclose(net(f, h, s)[0], net(f, h, torch.tensor([2, 1]))[0])  # and the step
 
 
+@pytest.mark.parametrize("levels", [3, 4])
+def test_unet_denoiser_runs_on_odd_grids(levels):
+    """The OPV2V grid is 50 x 176 BEV cells: 25 x 88, then 13 x 44 after pooling. Every scale of
+    x and of the belief must agree on any grid a config accepts, and the output keeps its size."""
+    net = UNetDenoiser(feat_channels=4, cond_channels=3, hidden_channels=8, levels=levels, time_embed_dim=8)
+    for hw in ((50, 176), (7, 9), (3, 5)):
+        f, h = torch.randn(1, 4, *hw), torch.randn(1, 3, *hw)
+        eo, ec = net(f, h, torch.tensor([1]))
+        assert eo.shape == ec.shape == f.shape
+
+
 def test_noise_free_unet_chain_starts_as_identity(cfg_of, steps):
     """An untrained U-Net predicts no noise: with F_S = sqrt(abar_S) X^ the refinement returns X^,
     so a warm-started World4V2X begins exactly where its Model 3 stands."""

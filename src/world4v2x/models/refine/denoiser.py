@@ -81,7 +81,8 @@ class UNetDenoiser(nn.Module):
 
     The two output heads (observed, occluded) start at zero: an untrained denoiser predicts no
     noise, so with a noise-free start of the chain the refinement begins as the identity on X^.
-    Inputs (B, D, H, W) with H and W divisible by 2**(levels - 1).
+    Any H and W: each scale is ceil(H / 2) x ceil(W / 2) of the one above (the strided conv of x
+    and the ceil-mode pooling of h agree), and the way up resizes to the skip's size.
     """
 
     def __init__(self, *, feat_channels: int, cond_channels: int, hidden_channels: int = 48, levels: int = 3,
@@ -112,7 +113,7 @@ class UNetDenoiser(nn.Module):
         for i in range(self.levels):
             if i > 0:
                 x = self.pool[i - 1](x)
-                c = nn.functional.avg_pool2d(c, 2)
+                c = nn.functional.avg_pool2d(c, 2, ceil_mode=True)
             x = self.down[i](x, emb) + self.cond[i](c)
             skips.append(x)
         for i in range(self.levels - 2, -1, -1):
