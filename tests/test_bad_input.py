@@ -107,7 +107,7 @@ def test_eval_refuses_overrides_that_change_the_weights_meaning(tiny_data, tmp_p
 
 
 def test_eval_allows_setting_overrides(tiny_data, tmp_path):
-    from world4v2x.engine.demo import load_trained
+    from world4v2x.engine.inference import load_trained
 
     cfg = load_config("tiny", [f"data.root={tiny_data}"])
     save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg, step=1)

@@ -10,7 +10,7 @@ import torch
 
 from world4v2x.config import config_to_dict, load_config
 from world4v2x.data import ClipDataset, CoopDataset, collate_clips
-from world4v2x.engine.evaluate import boxes_from_output
+from world4v2x.engine.inference import boxes_from_output
 from world4v2x.engine.train import ClipObjective
 from world4v2x.eval import frame_bytes, message_nbytes
 from world4v2x.interfaces import CoopBatch

@@ -81,6 +81,7 @@ def test_hidden_cars_are_in_all_but_not_in_visible(tiny_data, tmp_path):
         doc["frames"][stem]["99998"] = car
         doc["frames"][stem]["99999"] = parked
     path.write_text(json.dumps(doc))
+    ds = CoopDataset(cfg.data, cfg.wild, "test")  # the world state is read when the split is opened
     vis = CoopDataset(_cfg(root).data, cfg.wild, "test")
     for t in range(len(scn)):
         s = ds.sample(scn, t, ego)
@@ -95,7 +96,7 @@ def test_hidden_cars_are_in_all_but_not_in_visible(tiny_data, tmp_path):
 
 def test_recall_classes_partition_the_all_gt(tiny_data, tmp_path):
     from world4v2x.engine.checkpoint import save_checkpoint
-    from world4v2x.engine.demo import evaluate_checkpoint
+    from world4v2x.engine.evaluate import evaluate_checkpoint
     from world4v2x.models import build_model
 
     cfg = _cfg(tiny_data)
@@ -115,23 +116,22 @@ def test_all_gt_needs_the_world_state(tiny_data, tmp_path):
     for f in (root / "test").glob("*/world_state.json"):
         f.unlink()
     cfg = _cfg(root, "data.gt=all")
-    ds = CoopDataset(cfg.data, cfg.wild, "test")
-    scn = ds.scenarios[0]
+    # refused when the split is opened, before any frame is read
     with pytest.raises(DatasetError, match="only data.gt=visible"):
-        ds.sample(scn, 0, ds.test_ego(scn))
+        CoopDataset(cfg.data, cfg.wild, "test")
+    CoopDataset(_cfg(root).data, cfg.wild, "test")  # the standard GT needs no world state
     bad = tmp_path / "bad"
     shutil.copytree(tiny_data / "test", bad / "test")
     wf = next((bad / "test").glob("*/world_state.json"))
     wf.write_text(json.dumps({"format": "something-else"}))
-    ds = CoopDataset(_cfg(bad, "data.gt=all").data, cfg.wild, "test")
     with pytest.raises(DatasetError, match="world-state"):
-        for scn in ds.scenarios:
-            ds.sample(scn, 0, ds.test_ego(scn))
+        CoopDataset(_cfg(bad, "data.gt=all").data, cfg.wild, "test")
 
 
 def test_sweep_reproduces_the_async_evaluation_at_its_default_level(tiny_data, tmp_path):
     from world4v2x.engine.checkpoint import save_checkpoint
-    from world4v2x.engine.demo import evaluate_checkpoint, load_trained
+    from world4v2x.engine.evaluate import evaluate_checkpoint
+    from world4v2x.engine.inference import load_trained
     from world4v2x.engine.sweep import SWEEPS, plot_sweep, sweep, wild_at
     from world4v2x.models import build_model
 
@@ -155,7 +155,7 @@ def test_kept_runs_serve_visibility_sweeps_and_bandwidth_exactly(tiny_data, tmp_
     streaming again gives; any other key is streamed."""
     from world4v2x.engine.bandwidth import bandwidth_curve
     from world4v2x.engine.checkpoint import save_checkpoint
-    from world4v2x.engine.demo import load_trained
+    from world4v2x.engine.inference import load_trained
     from world4v2x.engine.evaluate import StreamCache, relabel, results_dict, run_stream, wild_for
     from world4v2x.engine.sweep import sweep
     from world4v2x.models import build_model

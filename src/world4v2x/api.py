@@ -15,8 +15,7 @@ import torch
 from .data import FrameInput, Sample, collate, prepare_frame
 from .data.dataset import frame_seed
 from .data.batch import merge_in_ego_frame, voxelize_agents
-from .engine.demo import load_trained
-from .engine.evaluate import boxes_from_output
+from .engine.inference import boxes_from_output, load_trained
 from .geometry import relative_transform
 
 

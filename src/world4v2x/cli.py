@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 from pathlib import Path
 
@@ -95,24 +96,48 @@ def _cmd_train(a) -> int:
 
 
 def _cmd_eval(a) -> int:
-    from .engine.demo import evaluate_checkpoint
+    from .engine.evaluate import evaluate_checkpoint
 
     settings = ["sync", "async"] if a.setting == "both" else [a.setting]
     overrides = list(a.overrides) + ([f"data.gt={a.gt}"] if a.gt else [])
     evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, overrides, out_dir=a.out, save_vis=a.save_vis,
-                        progress=not a.quiet, max_frames=a.max_frames)
+                        progress=not a.quiet, max_frames=a.max_frames, force=a.force, save_predictions=a.save_predictions)
     return 0
 
 
 def _read_results(path: str):
+    """results.json (or its folder), or saved predictions (``eval --save-predictions``): a
+    predictions folder ``.../predictions`` (both settings) or ``.../predictions/<setting>``;
+    an eval folder without results.json is read from its predictions."""
     import json
 
+    from .eval.predictions import PredictionsError
+
     p = Path(path)
-    p = p / "results.json" if p.is_dir() else p
     try:
+        pred = p if p.name == "predictions" else (p / "predictions" if p.is_dir() and not (p / "results.json").exists() else None)
+        if p.is_dir() and (p / "index.json").is_file():
+            from .engine.evaluate import results_from_predictions
+
+            r = results_from_predictions(p)
+            return {r["setting"]["setting"]: r}, None
+        if pred is not None and pred.is_dir():
+            from .engine.evaluate import results_from_predictions
+
+            out = {}
+            for sub in sorted(pred.iterdir()):
+                if (sub / "index.json").is_file():
+                    r = results_from_predictions(sub)
+                    out[r["setting"]["setting"]] = r
+            if out:
+                return out, None
+            return None, f"error: {pred}: holds no predictions (predictions/<setting>/index.json)"
+        p = p / "results.json" if p.is_dir() else p
         return json.loads(p.read_text()), None
     except (OSError, json.JSONDecodeError) as exc:
         return None, f"error: {p}: cannot read results ({exc})"
+    except PredictionsError as exc:
+        return None, f"error: {exc}"
 
 
 def _cmd_compare(a) -> int:
@@ -120,6 +145,9 @@ def _cmd_compare(a) -> int:
 
     # A and B may each be a comma-separated list: the same methods' results of several training
     # seeds, paired in order (the statistic is then the seed mean of A - B)
+    if a.json and Path(a.json).exists() and not a.force:
+        print(f"error: {a.json} already exists; pass --force to replace it, or choose another --json", file=sys.stderr)
+        return 2
     lists = [a.results_a.split(","), a.results_b.split(",")]
     if len(lists[0]) != len(lists[1]):
         print(f"error: compare: {len(lists[0])} results for A but {len(lists[1])} for B (one per seed each)", file=sys.stderr)
@@ -154,7 +182,8 @@ def _cmd_compare(a) -> int:
 def _cmd_sweep(a) -> int:
     from .engine.sweep import run_sweep_cli
 
-    run_sweep_cli(a.checkpoints, a.data, a.kind, a.split, a.out, a.overrides, progress=not a.quiet, max_frames=a.max_frames)
+    run_sweep_cli(a.checkpoints, a.data, a.kind, a.split, a.out, a.overrides, progress=not a.quiet, max_frames=a.max_frames,
+                  force=a.force)
     return 0
 
 
@@ -202,7 +231,16 @@ def _cmd_table(a) -> int:
 def _cmd_bandwidth(a) -> int:
     from .engine.bandwidth import run_bandwidth_cli
 
-    run_bandwidth_cli(a.checkpoints, a.data, a.split, a.out, progress=not a.quiet, max_frames=a.max_frames)
+    run_bandwidth_cli(a.checkpoints, a.data, a.split, a.out, progress=not a.quiet, max_frames=a.max_frames, force=a.force)
+    return 0
+
+
+def _cmd_animate(a) -> int:
+    from .engine.animate import animate
+
+    path = animate(a.source, a.data, a.out, a.split, a.scenario, a.setting, maps=a.maps, max_frames=a.max_frames,
+                   overrides=a.overrides, progress=not a.quiet)
+    print(f"wrote {path}")
     return 0
 
 
@@ -218,12 +256,44 @@ def _cmd_demo(a) -> int:
             raise ValueError(f"demo --rows: unknown row(s) {', '.join(bad)} (known: {', '.join(ALL_ROWS)})")
         rows = {r: ALL_ROWS[r] for r in a.rows}
     run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers, seed=a.seed,
-             sweep_frames=a.sweep_frames, rows=rows)
+             sweep_frames=a.sweep_frames, rows=rows, force=a.force)
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """Argument errors as one line (the command, the argument, what was expected), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
+        return v
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < v < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return v
+
+
+COUNT, NONNEG = _int_at_least(1), _int_at_least(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="world4v2x",
         description="V2X cooperative 3D detection with the World4V2X world model (OPV2V / V2XSet format).",
     )
@@ -237,10 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "demo (the main job), opv2v-like (64-ch LiDAR, 2-5 CAVs), v2xset-like (32-ch, RSUs).")
     s.add_argument("--out", required=True, help="dataset root to write")
     s.add_argument("--preset", default="demo", help="tiny | demo | opv2v-like | v2xset-like")
-    s.add_argument("--scenarios", type=int, default=None, help="train scenarios (validate/test get a quarter, at least 1)")
-    s.add_argument("--frames", type=int, default=None, help="frames per scenario (10 Hz)")
-    s.add_argument("--seed", type=int, default=0, help="world seed: the same seed writes the same dataset")
-    s.add_argument("--workers", type=int, default=1, help="processes (one scenario each)")
+    s.add_argument("--scenarios", type=COUNT, default=None, help="train scenarios (validate/test get a quarter, at least 1)")
+    s.add_argument("--frames", type=COUNT, default=None, help="frames per scenario (10 Hz)")
+    s.add_argument("--seed", type=NONNEG, default=0, help="world seed: the same seed writes the same dataset")
+    s.add_argument("--workers", type=COUNT, default=1, help="processes (one scenario each)")
     s.add_argument("--splits", default=None, help="comma-separated subset of train,validate,test (default: all)")
     s.add_argument("--force", action="store_true", help="write into a folder that is not empty")
     s.set_defaults(fn=_cmd_simulate)
@@ -253,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dir", help="dataset root")
     s.add_argument("--split", default="test")
     s.add_argument("--scenario", default="0", help="scenario name or index")
-    s.add_argument("--frame", type=int, default=0, help="frame index (position in the sorted stems)")
+    s.add_argument("--frame", type=NONNEG, default=0, help="frame index (position in the sorted stems)")
     s.add_argument("--ego", type=int, default=None, help="ego CAV id (default: the smallest CAV id)")
     s.add_argument("--setting", default="sync", choices=["sync", "async"])
     s.add_argument("--config", default="demo", help="config for ranges (default: demo)")
@@ -265,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("config_or_overrides", nargs="*", help="CONFIG (path or shipped name) then key=value overrides")
     s.add_argument("--out", default=None, help="run folder (default runs/<name>)")
     s.add_argument("--resume", default=None, help="run folder or checkpoint to continue exactly")
-    s.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this much time")
+    s.add_argument("--max-minutes", type=_positive_float, default=None, help="stop (and checkpoint) after this much time")
     s.add_argument("--force", action="store_true", help="start over in an --out folder that already holds a run")
     s.set_defaults(fn=_cmd_train)
 
@@ -276,10 +346,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--setting", default="both", choices=["sync", "async", "both"])
     s.add_argument("--out", default=None, help="output folder (default: runs/eval_<config name>_<split>)")
     s.add_argument("--save-vis", action="store_true", help="write detection and map pictures")
-    s.add_argument("--max-frames", type=int, default=0, help="evaluate only the first N frames (0: all)")
+    s.add_argument("--max-frames", type=NONNEG, default=0, help="evaluate only the first N frames (0: all)")
+    s.add_argument("--save-predictions", action="store_true",
+                   help="also write every frame's boxes, scores and GT: predictions/<setting>/<scenario>.npz + index.json")
     s.add_argument("--gt", choices=["visible", "all"], default=None,
                    help="visible: the field's protocol (default); all: every vehicle in range incl. CAVs, with "
                         "recall by visibility (simulated data only)")
+    s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")
     s.set_defaults(fn=_cmd_eval)
 
@@ -289,17 +362,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--kind", required=True, choices=["delay", "loss", "noise"])
     s.add_argument("--split", default="test")
     s.add_argument("--out", default=None, help="output folder (default runs/sweep_<kind>)")
-    s.add_argument("--max-frames", type=int, default=0, help="only the first N frames of the split (0: all)")
+    s.add_argument("--max-frames", type=NONNEG, default=0, help="only the first N frames of the split (0: all)")
     s.add_argument("--override", dest="overrides", action="append", default=[],
                    help="key=value for every checkpoint (e.g. data.gt=all); repeatable")
+    s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.set_defaults(fn=_cmd_sweep)
 
     s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")
     s.add_argument("results_a", help="results.json (or its folder) of method A; A1,A2,... for several training seeds")
     s.add_argument("results_b", help="results.json (or its folder) of method B, same split; B1,B2,... paired with A's")
-    s.add_argument("--n-boot", type=int, default=2000, help="bootstrap replicates")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--n-boot", type=COUNT, default=2000, help="bootstrap replicates")
+    s.add_argument("--seed", type=NONNEG, default=0, help="bootstrap seed")
     s.add_argument("--json", default=None, help="also write the comparison here")
+    s.add_argument("--force", action="store_true", help="replace an existing --json file")
     s.set_defaults(fn=_cmd_compare)
 
     s = sub.add_parser("table", help="Table 1 (both sort orders, MB/frame, flip rate) from results.json files")
@@ -312,8 +387,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default="data/demo")
     s.add_argument("--split", default="test")
     s.add_argument("--out", default=None, help="folder for bandwidth.{json,md,png} (default runs/bandwidth)")
-    s.add_argument("--max-frames", type=int, default=0, help="first N frames of the split (0: all)")
+    s.add_argument("--max-frames", type=NONNEG, default=0, help="first N frames of the split (0: all)")
+    s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.set_defaults(fn=_cmd_bandwidth)
+
+    s = sub.add_parser("animate", help="a scenario as a GIF / MP4: every agent's points, GT, detections (TP / FP), missed boxes")
+    s.add_argument("source", help="checkpoint or run folder (streams the scenario), or an eval folder with saved predictions")
+    s.add_argument("--data", required=True, help="dataset root")
+    s.add_argument("--split", default="test")
+    s.add_argument("--scenario", default=None, help="scenario name or index (default: the first)")
+    s.add_argument("--setting", default="async", choices=["sync", "async"])
+    s.add_argument("--out", required=True, help="FILE.gif, or FILE.mp4 where ffmpeg is on the PATH")
+    s.add_argument("--maps", action="store_true", help="also draw the observability M^ and the belief |h| beside the BEV")
+    s.add_argument("--max-frames", type=NONNEG, default=0, help="only the first N frames of the scenario (0: all)")
+    s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (as for eval)")
+    s.set_defaults(fn=_cmd_animate)
 
     s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
@@ -322,13 +410,37 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "evaluating the shipped checkpoints/demo/*.pt; the comparison rows are "
                                                         "trained by scripts/train_pretrained.sh")
     s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
-    s.add_argument("--workers", type=int, default=2, help="simulator processes")
-    s.add_argument("--seed", type=int, default=0, help="simulator seed when the data folder has to be written")
-    s.add_argument("--sweep-frames", type=int, default=160, help="test frames of the delay / loss / noise sweeps (0: all)")
+    s.add_argument("--workers", type=COUNT, default=2, help="simulator processes")
+    s.add_argument("--seed", type=NONNEG, default=0, help="simulator seed when the data folder has to be written")
+    s.add_argument("--sweep-frames", type=NONNEG, default=160, help="test frames of the delay / loss / noise sweeps (0: all)")
     s.add_argument("--rows", nargs="+", default=None,
                    help="report only these rows (default: every shipped row; with --train: the Table 2 rows)")
+    s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.set_defaults(fn=_cmd_demo)
     return p
+
+
+# how PyTorch re-raises an exception of a DataLoader worker in the main process: the original type,
+# its message replaced by this header and the worker's formatted traceback
+_WORKER_WRAP = re.compile(r"Caught (?P<name>\w+) in DataLoader worker process \d+\.\nOriginal (?P<tb>Traceback .*)", re.S)
+
+
+def unwrap_worker_error(exc: BaseException) -> tuple[str, str | None]:
+    """(the error's own message, the loader worker's traceback or None).
+
+    An error raised while a DataLoader worker reads a frame reaches the main process with the
+    worker's traceback as its message; the message the reader wrote is the last exception line
+    of that traceback (``module.Name: message``)."""
+    text = exc.args[0] if exc.args and isinstance(exc.args[0], str) else str(exc)
+    m = _WORKER_WRAP.match(text)
+    if not m:
+        return str(exc), None
+    tb = m.group("tb")
+    last = None
+    for last in re.finditer(rf"^(?:[\w.]+\.)?{m.group('name')}: ", tb, re.M):
+        pass
+    msg = tb[last.end():].rstrip("\n") if last is not None else text.splitlines()[0]
+    return msg, tb
 
 
 def main(argv=None) -> int:
@@ -337,12 +449,13 @@ def main(argv=None) -> int:
     from .engine.checkpoint import CheckpointError
     from .eval import EvalInputError
     from .io import PCDError
+    from .viz.animation import AnimationError
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     # key=value overrides may stand anywhere, also after --options
     if extra:
-        if args.cmd in ("train", "eval") and all("=" in x and not x.startswith("-") for x in extra):
+        if args.cmd in ("train", "eval", "animate") and all("=" in x and not x.startswith("-") for x in extra):
             target = "config_or_overrides" if args.cmd == "train" else "overrides"
             setattr(args, target, list(getattr(args, target)) + extra)
         else:
@@ -350,14 +463,20 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.fn(args) or 0)
-    except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, KeyError, ValueError, OSError) as exc:
+    except (ConfigError, DatasetError, CheckpointError, EvalInputError, PCDError, AnimationError, KeyError, ValueError,
+            OSError, RuntimeError) as exc:
+        msg, worker_tb = unwrap_worker_error(exc)
+        if isinstance(exc, RuntimeError) and not isinstance(exc, CheckpointError) and worker_tb is None:
+            raise  # not an input error: a bug keeps its traceback
         if args.verbose:
+            if worker_tb:
+                print(f"in the loader worker:\n{worker_tb}", file=sys.stderr, end="")
             raise
         if isinstance(exc, (FileExistsError, NotADirectoryError)) and exc.filename:
             # mkdir of an output folder over a file (e.g. --out pointing at a file)
             print(f"error: {exc.filename}: is a file, a folder was expected (--out names a folder)", file=sys.stderr)
         else:
-            print(f"error: {exc}", file=sys.stderr)
+            print(f"error: {msg}", file=sys.stderr)
         return 2
 
 

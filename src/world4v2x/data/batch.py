@@ -209,11 +209,12 @@ class ClipDataset(torch.utils.data.Dataset):
 class StreamDataset(torch.utils.data.Dataset):
     """Every frame of a split in streaming order with the fixed ego (the evaluation order)."""
 
-    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, max_frames: int = 0):
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, max_frames: int = 0,
+                 scenario: str | None = None):
         self.base = base
         self.cfg = cfg
         self.wild = wild or base.wild
-        self.items = list(base.stream())
+        self.items = [it for it in base.stream() if scenario is None or it[0].name == scenario]
         if max_frames and len(self.items) > max_frames:
             # the first max_frames frames in streaming order (the last scenario may be cut short)
             self.items = self.items[:max_frames]

@@ -188,35 +188,43 @@ def _fingerprint(data: bytes) -> dict:
     return {"size": len(data), "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
 
 
+def _numbers(value, n: int, path: Path, what: str, layout: str = "") -> list[float]:
+    """``value`` as ``n`` finite real numbers, else a DatasetError naming the file and the field."""
+    if not (isinstance(value, list) and len(value) == n) or not all(
+            isinstance(e, (int, float)) and not isinstance(e, bool) for e in value):
+        got = repr(value)
+        raise DatasetError(f"{path}: {what} must be {n} numbers{layout}, got {got if len(got) <= 80 else got[:77] + '...'}")
+    try:
+        out = [float(e) for e in value]
+    except OverflowError:
+        out = [math.inf]
+    if not all(math.isfinite(e) for e in out):
+        raise DatasetError(f"{path}: {what} holds NaN or infinite values")
+    return out
+
+
 def _check_meta(meta, path: Path) -> dict:
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: frame yaml must be a mapping")
     for k in _REQUIRED:
         if k not in meta:
             raise DatasetError(f"{path}: missing key '{k}'")
-    pose = meta["lidar_pose"]
-    if not (isinstance(pose, list) and len(pose) == 6):
-        raise DatasetError(f"{path}: 'lidar_pose' must be 6 numbers [x, y, z, roll, yaw, pitch]")
-    if not np.isfinite(np.asarray(pose, dtype=np.float64)).all():
-        raise DatasetError(f"{path}: 'lidar_pose' holds NaN or infinite values")
+    _numbers(meta["lidar_pose"], 6, path, "'lidar_pose'", " [x, y, z, roll, yaw, pitch]")
     veh = meta["vehicles"] or {}
     if not isinstance(veh, dict):
         raise DatasetError(f"{path}: 'vehicles' must be a mapping of actor id -> box")
+    ids = {}
     for vid, v in veh.items():
+        if isinstance(vid, bool) or not isinstance(vid, (int, str)) or not str(vid).lstrip("-").isdigit():
+            raise DatasetError(f"{path}: vehicle id {vid!r} is not an integer CARLA actor id")
         for k in ("location", "center", "angle", "extent"):
             if not isinstance(v, dict) or k not in v:
                 raise DatasetError(f"{path}: vehicle {vid} lacks '{k}'")
-            if not (isinstance(v[k], list) and len(v[k]) == 3):
-                raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers")
-            try:
-                finite = all(math.isfinite(float(e)) for e in v[k])
-            except (TypeError, ValueError):
-                raise DatasetError(f"{path}: vehicle {vid} '{k}' must be 3 numbers, got {v[k]!r}") from None
-            if not finite:
-                raise DatasetError(f"{path}: vehicle {vid} '{k}' holds NaN or infinite values")
+            _numbers(v[k], 3, path, f"vehicle {vid} '{k}'")
         if not all(float(e) > 0 for e in v["extent"]):
             raise DatasetError(f"{path}: vehicle {vid} 'extent' must be positive half-sizes, got {v['extent']}")
-    meta["vehicles"] = {int(k): v for k, v in veh.items()}
+        ids[int(vid)] = v
+    meta["vehicles"] = ids
     return meta
 
 
@@ -252,7 +260,9 @@ def load_meta(path: Path, use_cache: bool = True) -> dict:
     try:
         meta = yaml.load(raw, Loader=_Loader)
     except yaml.YAMLError as exc:
-        raise DatasetError(f"{path}: not valid YAML: {exc}") from exc
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise DatasetError(f"{path}: not valid YAML: {getattr(exc, 'problem', None) or exc}{where}") from exc
     return _check_meta(meta, path)
 
 
@@ -431,6 +441,18 @@ class CoopDataset:
         self._warned_rsu_ego: set = set()
         self._world: dict = {}
         self._metas: OrderedDict = OrderedDict()  # the last frame yamls read (``_meta``)
+        if data.gt != "visible":
+            self._check_world_states()
+
+    def _check_world_states(self) -> None:
+        """``data.gt`` other than ``visible`` needs every scenario's world state: read and checked
+        when the split is opened, so a missing or broken file fails before the first frame."""
+        for scn in self.scenarios:
+            world = load_world_state(scn)
+            if world is None:
+                raise DatasetError(f"{scn.path}: no {WORLD_STATE_FILE} (real OPV2V / V2XSet data): only "
+                                   f"data.gt=visible can be evaluated here (asked: data.gt={self.data.gt})")
+            self._world[scn.name] = world
 
     def __repr__(self) -> str:
         n = sum(len(s) for s in self.scenarios)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .evaluate import StreamCache, cached_stream, describe_model, results_dict, wild_for, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, refuse_existing, results_dict, wild_for, write_json
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: in
 
     ``cache``: runs kept by the caller (``StreamCache``); the level a checkpoint was evaluated at
     (its own knob value: the same configuration) is served from it."""
-    from .demo import load_trained
+    from .inference import load_trained
 
     out = {}
     for name, ck in checkpoints.items():
@@ -95,13 +95,14 @@ def plot_bandwidth(res: dict, path) -> None:
 
 
 def run_bandwidth_cli(checkpoints: list, data, split: str = "test", out=None, progress: bool = True,
-                      max_frames: int = 0) -> dict:
+                      max_frames: int = 0, force: bool = False) -> dict:
+    out = Path(out or "runs/bandwidth")
+    refuse_existing(out, ["bandwidth.json", "bandwidth.md", "bandwidth.png"], force, "this bandwidth curve")
     named = {(Path(c).stem if Path(c).is_file() else Path(c).name): c for c in checkpoints}
     res = bandwidth_curve(named, data, split, max_frames=max_frames, progress=progress)
     if not res:
         raise ValueError(f"bandwidth: none of {', '.join(named)} has a bandwidth setting "
                          f"(model.comm.method one of {', '.join(KNOBS)}; World4V2X's needs SOM)")
-    out = Path(out or "runs/bandwidth")
     out.mkdir(parents=True, exist_ok=True)
     write_json({"split": split, "setting": "async", "results": res}, out / "bandwidth.json")
     table = bandwidth_table(res)

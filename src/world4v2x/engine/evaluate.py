@@ -12,25 +12,10 @@ import torch
 
 from ..config import Config, WildConfig
 from ..data import CoopDataset, StreamDataset, collate, ground_truth_arrays
-from ..eval import evaluate, frame_bytes, postprocess, summarize_comm, temporal_stability
-from ..models.heads import decode_boxes
+from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
+from .inference import boxes_from_output
 
 log = logging.getLogger(__name__)
-
-
-def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndarray]]:
-    """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
-    p = cfg.post
-    res = []
-    raw = out.boxes if out.boxes is not None else decode_boxes(out.maps, model.grid, cfg.model.head.top_k)
-    for boxes, scores in raw:
-        b, s = postprocess(
-            boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),
-            score_threshold=p.score_threshold, nms_iou=p.nms_iou, nms_pre=p.nms_pre,
-            max_detections=p.max_detections, max_box_size=p.max_box_size, eval_range=cfg.data.eval_range,
-        )
-        res.append((b, s))
-    return res
 
 
 def _identity(x):
@@ -71,7 +56,8 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
         lat.append(1000.0 * (time.perf_counter() - t0))
         nbytes.append(frame_bytes(out.messages[0]))
         frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class),
-                       "scenario": fin.scenario, "frame": fin.frame})
+                       "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
+                       "agent_ids": [int(a) for a in fin.agent_ids]})
         if keep_outputs is not None:
             keep_outputs(fin, out, boxes, scores)
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
@@ -158,8 +144,15 @@ def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> 
 
 def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
     """The content of results.json: AP (both orders), stability, communication, latency, context."""
+    return {**run_figures(run, cfg.data.gt), **run_context(run, cfg, wild, split, model_desc)}
+
+
+def run_figures(run: dict, gt: str) -> dict:
+    """What results.json measures of a streamed run (or of saved predictions): AP in both orders
+    with the per-scenario match records, recall by visibility where the GT has classes, temporal
+    stability, communication, latency."""
     res = evaluate(run["frames"], per_scenario=True)
-    if cfg.data.gt == "all":
+    if gt == "all":
         from ..eval import ap_by_distance, recall_by_visibility
 
         res["recall_by_visibility"] = recall_by_visibility(run["frames"])
@@ -170,9 +163,15 @@ def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_des
         "stability": temporal_stability(run["frames"]),
         "communication": summarize_comm(run["bytes"]),
         "latency_ms_per_frame": {"median": float(np.median(lat)), "mean": float(lat.mean()), "frames": len(run["latency_ms"])},
+        "frames": len(run["frames"]),
+    }
+
+
+def run_context(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
+    """What results.json says of a run besides its figures: data, setting, protocol, model."""
+    return {
         "dataset": run["dataset"],
         "split": split,
-        "frames": len(run["frames"]),
         "setting": dataclasses.asdict(wild) | {"delay_frames": wild.delay_frames},
         "eval_range": list(cfg.data.eval_range),
         "ground_truth": cfg.data.gt,
@@ -184,6 +183,18 @@ def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_des
         "model": model_desc,
         "loader_stats": run["stats"],
     }
+
+
+def results_from_predictions(path) -> dict:
+    """A results.json entry recomputed from predictions saved by ``eval --save-predictions``
+    (a ``predictions/<setting>`` folder or its index.json): the same figures, the same context."""
+    from ..eval.predictions import load_predictions
+
+    pred = load_predictions(path)
+    ctx = pred["context"]["results"]
+    run = {"frames": pred["frames"], "bytes": [f["bytes"] for f in pred["frames"]],
+           "latency_ms": [f["latency_ms"] for f in pred["frames"]]}
+    return {**run_figures(run, ctx["ground_truth"]), **ctx}
 
 
 def wild_for(cfg: Config, setting: str) -> WildConfig:
@@ -199,6 +210,21 @@ def describe_model(model, cfg: Config, source: str) -> dict:
             "cdr_steps": cfg.model.cdr.steps, "bev_cell_m": [float(c) for c in cfg.bev_cell], "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
 
 
+class ResultsExistError(ValueError):
+    """An output folder or file already holds results that a command would replace."""
+
+
+def refuse_existing(out, names, force: bool, command: str) -> None:
+    """Before any work: ``out`` (a folder) must not hold any of ``names`` unless ``force``.
+    Results are written under temporary names and renamed, so a refused or failed run leaves
+    what was there as it was."""
+    out = Path(out)
+    held = [n for n in names if (out / n).exists()]
+    if held and not force:
+        raise ResultsExistError(f"{out}: already holds results ({', '.join(held[:3])}{', ...' if len(held) > 3 else ''}) "
+                                f"that {command} would replace; pass --force to replace them, or choose another --out")
+
+
 def write_json(obj, path) -> None:
     import json
     import os
@@ -210,4 +236,77 @@ def write_json(obj, path) -> None:
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)  # the previous file at ``path`` stays as it was
+        raise
+
+
+def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), overrides=None, out_dir=None,
+                        save_vis=False, progress=True, max_frames=0, force: bool = False,
+                        save_predictions: bool = False) -> dict:
+    """``world4v2x eval``: streams ``split`` for each setting, writes ``results.json``,
+    ``results.md`` and OpenCOOD's ``eval.yaml`` / ``eval_global_sort.yaml`` (the first setting;
+    the second as ``eval_<setting>.yaml`` / ``eval_<setting>_global_sort.yaml``); with
+    ``save_predictions`` every frame's boxes under ``predictions/<setting>/``. An ``out_dir``
+    that already holds results is refused unless ``force``."""
+    from ..config import config_to_dict
+    from ..data.dataset import index_split
+    from ..eval import ap_table, method_table, opencood_eval, visibility_table
+    from ..eval.predictions import save_predictions as write_predictions
+    from .inference import load_trained
+    from .report import VisCollector, extras_line
+
+    model, cfg, ck = load_trained(path, overrides, data)
+    out = Path(out_dir) if out_dir else Path("runs") / f"eval_{cfg.name}_{split}"
+    yamls = [n for i, s in enumerate(settings) for n in _opencood_names(i, s)]
+    refuse_existing(out, ["results.json", "results.md", *yamls, "predictions"], force, "this evaluation")
+    out.mkdir(parents=True, exist_ok=True)
+    all_res = {}
+    for i, setting in enumerate(settings):
+        wild = wild_for(cfg, setting)
+        vis = VisCollector(cfg) if save_vis else None
+        run = run_stream(model, cfg, split, wild, max_frames=max_frames, progress=progress, keep_outputs=vis)
+        desc = describe_model(model, cfg, ck["path"])
+        all_res[setting] = results_dict(run, cfg, wild, split, desc)
+        oc = opencood_eval(run["frames"])
+        for name, order in zip(_opencood_names(i, setting), ("local", "global")):
+            _write_yaml(oc[order], out / name)
+        if save_predictions:
+            stems = {s.name: s.stems for s in index_split(cfg.data.root, split)}
+            context = {"results": run_context(run, cfg, wild, split, desc), "config": config_to_dict(cfg)}
+            write_predictions(run, out / "predictions", setting, context, stems)
+        if vis is not None:
+            vis.save(out, f"{cfg.name}_{setting}")
+    write_json(all_res, out / "results.json")
+    md = [f"# {cfg.name} on {data} ({split})\n", f"Protocol: `data.protocol={cfg.data.protocol}` "
+          f"(test ego: {all_res[settings[0]]['protocol']['test_ego']}; at most {cfg.data.max_agents} agents, "
+          f"{cfg.data.comm_range:g} m).\n"]
+    for setting, r in all_res.items():
+        md.append(ap_table(r, f"{setting}"))
+        md.append(extras_line(r))
+        md.append(visibility_table(r))
+    md.append(method_table({cfg.name: all_res}))
+    (out / "results.md").write_text("\n".join(md))
+    print("\n".join(md))  # the command's own output: the table
+    log.info("wrote %s", out / "results.json")
+    return all_res
+
+
+def _opencood_names(i: int, setting: str) -> tuple[str, str]:
+    """OpenCOOD's file names for the i-th evaluated setting: its inference writes ``eval.yaml``
+    (local order) and ``eval_global_sort.yaml``; a second setting takes its name as a suffix."""
+    stem = "eval" if i == 0 else f"eval_{setting}"
+    return f"{stem}.yaml", f"{stem}_global_sort.yaml"
+
+
+def _write_yaml(obj, path) -> None:
+    import os
+
+    import yaml
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(yaml.safe_dump(obj, sort_keys=False))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
         raise

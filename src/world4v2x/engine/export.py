@@ -15,7 +15,7 @@ from .checkpoint import load_checkpoint, load_model_state, save_checkpoint
 
 
 def export(src, dst, overrides: list[str] | None = None) -> None:
-    from .demo import trained_config
+    from .inference import trained_config
 
     ck = load_checkpoint(src, prefer="latest")
     # `name=...` relabels the row; everything else only as far as eval may change it

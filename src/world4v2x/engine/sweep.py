@@ -16,7 +16,7 @@ import dataclasses
 import logging
 from pathlib import Path
 
-from .evaluate import StreamCache, cached_stream, describe_model, results_dict, wild_for, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, refuse_existing, results_dict, write_json
 
 log = logging.getLogger(__name__)
 
@@ -95,16 +95,17 @@ def plot_sweep(res: dict, kind: str, path) -> None:
 
 
 def run_sweep_cli(checkpoints: list, data, kind: str, split: str = "test", out=None, overrides=None,
-                  progress: bool = True, max_frames: int = 0) -> dict:
-    from .demo import load_trained
+                  progress: bool = True, max_frames: int = 0, force: bool = False) -> dict:
+    from .inference import load_trained
 
+    out = Path(out or f"runs/sweep_{kind}")
+    refuse_existing(out, [f"sweep_{kind}.{ext}" for ext in ("json", "md", "png")], force, "this sweep")
     models = {}
     for ck in checkpoints:
         model, cfg, c = load_trained(ck, overrides, data)
         name = Path(ck).stem if Path(ck).is_file() else Path(ck).name
         models[name] = (model, cfg, c["path"])
     res = sweep(models, data, kind, split, progress=progress, max_frames=max_frames)
-    out = Path(out or f"runs/sweep_{kind}")
     out.mkdir(parents=True, exist_ok=True)
     write_json({"kind": kind, "levels": SWEEPS[kind][0], "split": split, "results": res}, out / f"sweep_{kind}.json")
     table = sweep_table(res, kind)

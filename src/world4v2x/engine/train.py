@@ -23,9 +23,10 @@ from ..losses import detection_loss
 from ..models import build_model
 from ..models.heads import batch_targets
 from ..precision import describe as describe_precision
-from ..precision import autocast, full_precision, use_bf16, use_channels_last
+from ..precision import autocast, full_precision, use_bf16
 from .checkpoint import CheckpointError, init_from_checkpoint, load_checkpoint, load_model_state, save_checkpoint
 from .evaluate import results_dict, run_stream, wild_for, describe_model, write_json
+from .inference import default_device, to_memory_format
 
 log = logging.getLogger(__name__)
 
@@ -143,17 +144,6 @@ def _dist_setup():
     if dev is not None:
         torch.cuda.set_device(dev)
     return dist.get_rank(), world, dev
-
-
-def to_memory_format(model: nn.Module, cfg: Config, device: torch.device) -> nn.Module:
-    """Channels-last conv weights where the conv stages run channels-last (``use_channels_last``)."""
-    if use_channels_last(cfg.compute.channels_last, cfg.compute.precision, device):
-        model.to(memory_format=torch.channels_last)
-    return model
-
-
-def default_device() -> torch.device:
-    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
 def _batches(n_items: int, batch: int, seed: int, epoch: int) -> list[list[int]]:

@@ -94,10 +94,12 @@ def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds
     return (order, tp, gt_of) if return_gt else (order, tp)
 
 
-def voc_ap(tp: np.ndarray, num_gt: int) -> float:
-    """VOC all-point AP of a TP flag sequence already in ranking order."""
+def voc_curve(tp: np.ndarray, num_gt: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """VOC all-point AP of a TP flag sequence already in ranking order, with the interpolated
+    curve it integrates: (ap, mrec, mpre), recall and precision padded with 0 / 1 and 0 / 0 at
+    the ends as OpenCOOD's ``voc_ap`` returns them."""
     if num_gt == 0:
-        return 0.0
+        return 0.0, np.zeros(0), np.zeros(0)
     tp = np.asarray(tp, dtype=np.float64)
     ctp = np.cumsum(tp)
     cfp = np.cumsum(1.0 - tp)
@@ -107,7 +109,12 @@ def voc_ap(tp: np.ndarray, num_gt: int) -> float:
     mpre = np.concatenate([[0.0], prec, [0.0]])
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
     idx = np.nonzero(mrec[1:] != mrec[:-1])[0] + 1
-    return float(np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx]))
+    return float(np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx])), mrec, mpre
+
+
+def voc_ap(tp: np.ndarray, num_gt: int) -> float:
+    """VOC all-point AP of a TP flag sequence already in ranking order."""
+    return voc_curve(tp, num_gt)[0]
 
 
 def ap_from_matches(scores: np.ndarray, tp: np.ndarray, num_gt: int, thresholds) -> dict:
@@ -115,6 +122,44 @@ def ap_from_matches(scores: np.ndarray, tp: np.ndarray, num_gt: int, thresholds)
     order): ``scores`` (N,), ``tp`` (len(thresholds), N) bool. ``global`` re-sorts by score (stable)."""
     g = np.argsort(-scores, kind="stable")
     return {f"{t:g}": {"local": voc_ap(tp[k], num_gt), "global": voc_ap(tp[k][g], num_gt)} for k, t in enumerate(thresholds)}
+
+
+def _match_split(frames, thr: tuple):
+    """Every frame matched at every threshold: per frame its TP flags and sorted scores, the
+    (scenario, GT count) pairs, and the split's flags / scores in local order and its GT count."""
+    data = check_frames(frames)
+    tps, scores, scn = [], [], []
+    num_gt = 0
+    for i, (pb, ps, gt) in enumerate(data):
+        order, tp = match_frame(pb, ps, gt, thr)
+        tps.append(tp)
+        scores.append(ps[order])
+        num_gt += len(gt)
+        scn.append((str(frames[i].get("scenario", "")), len(gt)))
+    tp_local = np.concatenate(tps, axis=1) if tps else np.zeros((len(thr), 0), bool)
+    all_scores = np.concatenate(scores) if scores else np.zeros(0)
+    return tps, scores, scn, tp_local, all_scores, num_gt
+
+
+def opencood_eval(frames) -> dict:
+    """OpenCOOD's ``eval.yaml`` content in both orders: ``{"local": {...}, "global": {...}}``, each
+    ``ap30``, ``ap_50``, ``ap_70`` (fractions) and ``mpre_50``, ``mrec_50``, ``mpre_70``,
+    ``mrec_70`` (the interpolated curves), the key names OpenCOOD writes (its ``eval.yaml`` is
+    the local order, ``eval_global_sort.yaml`` the global one)."""
+    thr = (0.3, 0.5, 0.7)
+    _, _, _, tp_local, all_scores, num_gt = _match_split(frames, thr)
+    g = np.argsort(-all_scores, kind="stable")
+    out = {}
+    for order, perm in (("local", slice(None)), ("global", g)):
+        d = {}
+        for k, (name, t) in enumerate((("30", 0.3), ("50", 0.5), ("70", 0.7))):
+            ap, mrec, mpre = voc_curve(tp_local[k][perm], num_gt)
+            d["ap30" if name == "30" else f"ap_{name}"] = ap
+            if name != "30":
+                d[f"mpre_{name}"] = mpre.tolist()
+                d[f"mrec_{name}"] = mrec.tolist()
+        out[order] = d
+    return out
 
 
 def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS, per_scenario: bool = False) -> dict:
@@ -129,18 +174,8 @@ def evaluate(frames, iou_thresholds=DEFAULT_THRESHOLDS, per_scenario: bool = Fal
     threshold), from which the AP of any multiset of scenarios follows exactly (the paired
     bootstrap of ``world4v2x compare``).
     """
-    data = check_frames(frames)
     thr = tuple(float(t) for t in iou_thresholds)
-    tps, scores, scn = [], [], []
-    num_gt = 0
-    for i, (pb, ps, gt) in enumerate(data):
-        order, tp = match_frame(pb, ps, gt, thr)
-        tps.append(tp)
-        scores.append(ps[order])
-        num_gt += len(gt)
-        scn.append((str(frames[i].get("scenario", "")), len(gt)))
-    tp_local = np.concatenate(tps, axis=1) if tps else np.zeros((len(thr), 0), bool)
-    all_scores = np.concatenate(scores) if scores else np.zeros(0)
+    tps, scores, scn, tp_local, all_scores, num_gt = _match_split(frames, thr)
     out = {"ap": ap_from_matches(all_scores, tp_local, num_gt, thr), "num_gt": int(num_gt), "num_pred": int(len(all_scores))}
     if per_scenario:
         per: dict = {}

@@ -1,0 +1,114 @@
+"""``world4v2x animate``: one scenario streamed by a trained model (memory carried frame to frame,
+exactly as in evaluation) and written as a GIF / MP4; or drawn from the predictions an
+evaluation saved (``eval --save-predictions``), without the model."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..data import CoopDataset, StreamDataset, collate
+from ..data.dataset import GT_CLASSES, DatasetError
+from ..geometry import relative_transform, transform_points
+from ..viz.animation import check_output, draw_frame, write_animation
+from .evaluate import wild_for
+from .inference import boxes_from_output, load_trained
+
+log = logging.getLogger(__name__)
+
+
+def _pick(ds: CoopDataset, scenario: str | None):
+    names = [s.name for s in ds.scenarios]
+    if scenario is None:
+        return ds.scenarios[0]
+    if scenario in names:
+        return ds.scenarios[names.index(scenario)]
+    if scenario.isdigit() and int(scenario) < len(names):
+        return ds.scenarios[int(scenario)]
+    raise DatasetError(f"{ds.root}/{ds.split}: no scenario '{scenario}' (have {', '.join(names)}, or an index "
+                       f"0..{len(names) - 1})")
+
+
+def _points_and_agents(sample, max_points: int = 40000):
+    """Every agent's cloud moved into the ego frame with its transmitted pose, and the agents."""
+    ego_pose = sample.agents[0].pose
+    pts, agents = [], []
+    rng = np.random.default_rng(0)
+    for k, a in enumerate(sample.agents):
+        t = relative_transform(a.pose, ego_pose)
+        p = a.points
+        if len(p) > max_points:
+            p = p[rng.choice(len(p), max_points, replace=False)]
+        pts.append(transform_points(p, t)[:, :3] if len(p) else np.zeros((0, 3)))
+        agents.append((float(t[0, 3]), float(t[1, 3]), "ego" if k == 0 else ("RSU" if a.is_rsu else "CAV"), a.agent_id))
+    return pts, agents
+
+
+def animate(source, data, out, split: str = "test", scenario: str | None = None, setting: str = "async",
+            maps: bool = False, max_frames: int = 0, overrides=None, progress: bool = True) -> Path:
+    """``source``: a checkpoint / run folder, or an evaluation folder with saved predictions
+    (``predictions/<setting>/index.json``). Writes ``out`` (.gif, or .mp4 with ffmpeg)."""
+    check_output(out)
+    pred_index = Path(source) / "predictions" / setting / "index.json"
+    if Path(source).is_dir() and pred_index.is_file():
+        if maps:
+            raise ValueError(f"{source}: --maps needs the model (a checkpoint); saved predictions hold no maps")
+        return _from_predictions(pred_index, data, out, split, scenario, max_frames)
+    model, cfg, _ = load_trained(source, overrides, data)
+    wild = wild_for(cfg, setting)
+    base = CoopDataset(cfg.data, wild, split)
+    scn = _pick(base, scenario)
+    stream = StreamDataset(base, cfg, wild, scenario=scn.name)
+    n = len(stream) if not max_frames else min(max_frames, len(stream))
+    classes = GT_CLASSES if cfg.data.gt != "visible" else None
+    dev = next(model.parameters()).device
+    model.eval()
+    model.reset()
+    images = []
+    with torch.no_grad():
+        for i in range(n):
+            fin = stream[i]
+            out_ = model.step(collate([fin]).to(dev))
+            (boxes, scores), = boxes_from_output(out_, model, cfg)
+            scn_, t, ego = stream.items[i]
+            pts, agents = _points_and_agents(base.sample(scn_, t, ego, wild))
+            fmaps = None
+            if maps:
+                fmaps = {"observability M^": out_.m_hat[0, 0].float().cpu().numpy()}
+                if out_.belief is not None:
+                    fmaps["belief |h| (mean over channels)"] = out_.belief[0].abs().mean(0).float().cpu().numpy()
+            frame = {"points": pts, "agents": agents, "gt": fin.gt_boxes, "gt_class": fin.gt_class, "pred": boxes,
+                     "scores": scores, "title": f"{scn.name} frame {scn.stems[t]}  t = {0.1 * t:.1f} s ({setting})"}
+            images.append(draw_frame(frame, cfg.data.eval_range, classes, maps=fmaps, map_extent=cfg.data.lidar_range))
+    path = write_animation(images, out)
+    log.info("wrote %s (%d frames of %s)", path, len(images), scn.name)
+    return path
+
+
+def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Path:
+    import dataclasses
+
+    from ..config import config_from_dict
+    from ..eval.predictions import load_predictions
+
+    pred = load_predictions(index)
+    cfg = config_from_dict(pred["context"]["config"], where=str(index))
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
+    wild = wild_for(cfg, pred["setting"])
+    base = CoopDataset(cfg.data, wild, split)
+    scn = _pick(base, scenario)
+    frames = [f for f in pred["frames"] if f["scenario"] == scn.name]
+    if not frames:
+        raise DatasetError(f"{index}: no predictions of scenario {scn.name}")
+    frames = frames[:max_frames] if max_frames else frames
+    images = []
+    for f in frames:
+        pts, agents = _points_and_agents(base.sample(scn, f["frame"], f["ego_id"], wild))
+        images.append(draw_frame({"points": pts, "agents": agents, "gt": f["gt_boxes"], "gt_class": f["gt_class"],
+                                  "pred": f["pred_boxes"], "scores": f["pred_scores"],
+                                  "title": f"{scn.name} frame {f['stem']}  t = {0.1 * f['frame']:.1f} s ({pred['setting']})"},
+                                 cfg.data.eval_range, GT_CLASSES if f["gt_class"] is not None else None))
+    return write_animation(images, out)

@@ -1,0 +1,96 @@
+"""A trained model ready to run: its checkpoint loaded, its config with the overrides that may
+change on trained weights, the device and memory format, and its boxes decoded. What ``eval``,
+``sweep``, ``bandwidth``, ``export`` and the Python API (``api.StreamingDetector``) share."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..config import Config, ConfigError, config_from_dict, config_to_dict, merge_dicts, parse_overrides
+from ..eval import postprocess
+from ..models import build_model
+from ..models.heads import decode_boxes
+from ..precision import use_channels_last
+from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
+
+
+# what may change on a trained checkpoint: the setting it is evaluated in, the protocol, the
+# post-processing, how it runs. Anything else (voxel size, ranges of the grid, channels, the
+# stages ...) changes what the weights mean and is refused.
+EVAL_OVERRIDABLE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
+                    "data.use_cache", "data.gt", "data.recent_frames", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
+                    "train.num_workers",
+                    # bandwidth settings: what is sent, not what the weights mean (engine/bandwidth.py)
+                    "model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
+                    "model.comm.change_threshold", "model.comm.min_weight")
+
+
+def _flat_keys(d: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.extend(_flat_keys(v, key + ".") if isinstance(v, dict) else [key])
+    return out
+
+
+def check_eval_overrides(overrides: list[str], where: str) -> dict:
+    """Parses ``key=value`` overrides for a trained model; refuses the keys that would change
+    what its weights mean (naming them and listing what is allowed)."""
+    parsed = parse_overrides(overrides)
+    bad = [k for k in _flat_keys(parsed) if not any(k == a or (a.endswith(".") and k.startswith(a)) for a in EVAL_OVERRIDABLE)]
+    if bad:
+        raise ConfigError(f"{where}: override(s) {', '.join(bad)} would change what the trained weights mean; on a "
+                          f"checkpoint only these may change: {', '.join(a + '*' if a.endswith('.') else a for a in EVAL_OVERRIDABLE)}")
+    return parsed
+
+
+def trained_config(ck: dict, overrides: list[str] | None = None, data_root: str | None = None, name: str | None = None):
+    """A checkpoint's stored config with eval-safe overrides (``check_eval_overrides``), the data
+    root and the row name applied, checked again as a whole."""
+    raw = config_to_dict(checkpoint_config(ck))
+    if overrides:
+        raw = merge_dicts(raw, check_eval_overrides(overrides, f"{ck['path']} + command line"))
+    if data_root is not None:
+        raw["data"]["root"] = str(data_root)
+    if name is not None:
+        raw["name"] = name
+    return config_from_dict(raw, where=f"{ck['path']} + command line")
+
+
+def load_trained(path, overrides: list[str] | None = None, data_root: str | None = None, device=None):
+    """Checkpoint (file or run folder) -> (model on ``device``, its config with overrides applied)."""
+    ck = load_checkpoint(path, map_location="cpu")
+    cfg = trained_config(ck, overrides, data_root)
+    model = build_model(cfg)
+    load_model_state(model, ck)
+    dev = torch.device(device) if device is not None else default_device()
+    to_memory_format(model.to(dev), cfg, dev).eval()
+    return model, cfg, ck
+
+
+def to_memory_format(model: nn.Module, cfg: Config, device: torch.device) -> nn.Module:
+    """Channels-last conv weights where the conv stages run channels-last (``use_channels_last``)."""
+    if use_channels_last(cfg.compute.channels_last, cfg.compute.precision, device):
+        model.to(memory_format=torch.channels_last)
+    return model
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndarray]]:
+    """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
+    p = cfg.post
+    res = []
+    raw = out.boxes if out.boxes is not None else decode_boxes(out.maps, model.grid, cfg.model.head.top_k)
+    for boxes, scores in raw:
+        b, s = postprocess(
+            boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),
+            score_threshold=p.score_threshold, nms_iou=p.nms_iou, nms_pre=p.nms_pre,
+            max_detections=p.max_detections, max_box_size=p.max_box_size, eval_range=cfg.data.eval_range,
+        )
+        res.append((b, s))
+    return res

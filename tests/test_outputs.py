@@ -1,0 +1,125 @@
+"""What an evaluation gives to take away: OpenCOOD's eval.yaml, every frame's boxes as .npz with
+an index (read back by the API, by compare and by table), and a scenario as an animation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from world4v2x.cli import main
+from world4v2x.config import load_config
+from world4v2x.engine.checkpoint import save_checkpoint
+from world4v2x.eval.predictions import FORMAT, PredictionsError, load_predictions
+from world4v2x.models import build_model
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_data, tmp_path_factory):
+    """A tiny model evaluated in both settings with its predictions saved (first 12 frames)."""
+    import torch
+
+    torch.manual_seed(0)
+    tmp = tmp_path_factory.mktemp("pred")
+    cfg = load_config("tiny", [f"data.root={tiny_data}"])
+    ck = save_checkpoint(tmp / "m.pt", model=build_model(cfg), cfg=cfg)
+    ev = tmp / "ev"
+    assert main(["-q", "eval", str(ck), "--data", str(tiny_data), "--out", str(ev), "--max-frames", "12",
+                 "--save-predictions", "post.score_threshold=0.05"]) == 0
+    return ck, ev
+
+
+def test_eval_writes_opencood_eval_yaml_in_both_orders(evaluated):
+    _, ev = evaluated
+    res = json.loads((ev / "results.json").read_text())
+    for name, setting, order in (("eval.yaml", "sync", "local"), ("eval_global_sort.yaml", "sync", "global"),
+                                 ("eval_async.yaml", "async", "local"), ("eval_async_global_sort.yaml", "async", "global")):
+        doc = yaml.safe_load((ev / name).read_text())
+        assert set(doc) == {"ap30", "ap_50", "ap_70", "mpre_50", "mrec_50", "mpre_70", "mrec_70"}
+        ap = res[setting]["ap"]
+        assert doc["ap30"] == pytest.approx(ap["0.3"][order], abs=1e-12)
+        assert doc["ap_50"] == pytest.approx(ap["0.5"][order], abs=1e-12)
+        assert doc["ap_70"] == pytest.approx(ap["0.7"][order], abs=1e-12)
+        # the curve OpenCOOD integrates: padded recall 0 .. 1, precision non-increasing
+        mrec, mpre = np.asarray(doc["mrec_50"]), np.asarray(doc["mpre_50"])
+        assert mrec[0] == 0 and mrec[-1] == 1 and len(mrec) == len(mpre) == res[setting]["num_pred"] + 2
+        assert (np.diff(mpre) <= 1e-12).all()
+        idx = np.nonzero(mrec[1:] != mrec[:-1])[0] + 1
+        assert np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx]) == pytest.approx(doc["ap_50"], abs=1e-12)
+
+
+def test_saved_predictions_hold_every_frame_and_recompute_the_same_figures(evaluated, tiny_data):
+    from world4v2x.engine.evaluate import results_from_predictions
+
+    _, ev = evaluated
+    res = json.loads((ev / "results.json").read_text())
+    for setting in ("sync", "async"):
+        index = json.loads((ev / "predictions" / setting / "index.json").read_text())
+        assert index["format"] == FORMAT and index["setting"] == setting and "x y z dx dy dz yaw" in index["box_layout"]
+        pred = load_predictions(ev / "predictions" / setting)
+        frames = pred["frames"]
+        assert len(frames) == res[setting]["frames"] > 0
+        assert sum(len(f["pred_scores"]) for f in frames) == res[setting]["num_pred"]
+        assert sum(len(f["gt_boxes"]) for f in frames) == res[setting]["num_gt"]
+        f0 = frames[0]
+        assert f0["pred_boxes"].shape[1] == 7 and f0["agent_ids"][0] == f0["ego_id"] and len(f0["stem"]) == 6
+        assert (tiny_data / "test" / f0["scenario"] / str(f0["ego_id"]) / f"{f0['stem']}.pcd").is_file()
+        again = results_from_predictions(ev / "predictions" / setting)
+        for thr, v in res[setting]["ap"].items():
+            for order in ("local", "global"):
+                assert again["ap"][thr][order] == pytest.approx(v[order], abs=1e-6), (setting, thr, order)
+        assert again["communication"] == pytest.approx(res[setting]["communication"])
+        assert again["stability"]["flip_rate"] == pytest.approx(res[setting]["stability"]["flip_rate"])
+        assert again["ground_truth"] == res[setting]["ground_truth"] and again["model"] == res[setting]["model"]
+
+
+def test_compare_and_table_work_from_saved_predictions(evaluated, capsys):
+    _, ev = evaluated
+    capsys.readouterr()
+    assert main(["-q", "compare", str(ev / "predictions"), str(ev), "--n-boot", "50"]) == 0
+    out = capsys.readouterr().out
+    assert "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
+    assert main(["-q", "table", f"saved={ev / 'predictions'}", f"json={ev}", "--ref", "json"]) == 0
+    assert "| saved | +0.00 [+0.00, +0.00]" in capsys.readouterr().out
+
+
+def test_damaged_predictions_are_one_line_errors(evaluated, tmp_path, capsys):
+    import shutil
+
+    _, ev = evaluated
+    bad = tmp_path / "predictions"
+    shutil.copytree(ev / "predictions", bad)
+    first = sorted((bad / "sync").glob("*.npz"))[0]
+    first.write_bytes(b"junk")
+    with pytest.raises(PredictionsError, match=first.name):
+        load_predictions(bad / "sync")
+    (bad / "async" / "index.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(PredictionsError, match="not a world4v2x predictions index"):
+        load_predictions(bad / "async")
+    assert main(["-q", "compare", str(bad / "sync"), str(ev)]) == 2
+    err = capsys.readouterr().err
+    assert first.name in err and err.count("\n") == 1
+
+
+def test_animate_a_scenario_from_the_model_and_from_saved_predictions(evaluated, tiny_data, tmp_path, capsys):
+    from PIL import Image
+
+    ck, ev = evaluated
+    gif = tmp_path / "a.gif"
+    assert main(["-q", "animate", str(ck), "--data", str(tiny_data), "--out", str(gif), "--max-frames", "3", "--maps",
+                 "data.gt=all"]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames == 3 and im.size[0] > im.size[1]
+    gif2 = tmp_path / "b.gif"
+    assert main(["-q", "animate", str(ev), "--data", str(tiny_data), "--out", str(gif2), "--setting", "sync",
+                 "--max-frames", "2"]) == 0
+    with Image.open(gif2) as im:
+        assert im.n_frames == 2
+    capsys.readouterr()
+    assert main(["-q", "animate", str(ck), "--data", str(tiny_data), "--out", str(tmp_path / "c.avi")]) == 2
+    err = capsys.readouterr().err
+    assert "c.avi" in err and ".gif or .mp4" in err and err.count("\n") == 1 and not (tmp_path / "c.avi").exists()
+    assert main(["-q", "animate", str(ck), "--data", str(tiny_data), "--out", str(gif), "--scenario", "nope"]) == 2
+    assert "no scenario 'nope'" in capsys.readouterr().err
