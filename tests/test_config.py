@@ -9,7 +9,7 @@ def test_shipped_configs_load_and_derive_sizes():
     assert c.grid_size == (704, 200, 1)
     assert c.bev_shape == (50, 176)  # OpenCOOD fusion resolution: 0.4 m x stride 2 x shrink 2
     assert c.bev_cell == pytest.approx((1.6, 1.6))
-    d = load_config("demo")  # 0.8 m BEV cells: the first backbone block at stride 1 (issue 9)
+    d = load_config("demo")  # 0.8 m BEV cells: the first backbone block at stride 1
     assert d.grid_size == (128, 64, 1) and d.bev_shape == (64, 128) and d.bev_cell == pytest.approx((0.8, 0.8))
     assert load_config("demo_single").model.mode == "single"
     fw = load_config("demo_framewise").model  # the paper's Model 3: SOM on, TCE and CDR off
@@ -33,7 +33,8 @@ def test_every_demo_row_has_a_config_and_its_shipped_checkpoint_loads():
     from its stored config and loads its weights strictly (no retraining needed to run the demo)."""
     from pathlib import Path
 
-    from world4v2x.engine.demo import ALL_ROWS, EXPERIMENT_PAIRS, load_trained
+    from world4v2x.engine.demo import ALL_ROWS, EXPERIMENT_PAIRS
+    from world4v2x.engine.inference import load_trained
 
     ship = Path(__file__).resolve().parents[1] / "checkpoints" / "demo"
     for name, (config, _) in ALL_ROWS.items():

@@ -10,6 +10,7 @@ and are never written in YAML.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import re
 import typing
@@ -19,7 +20,8 @@ from typing import Any, Literal, get_args, get_origin
 
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+# the shipped configs live inside the package, so a wheel and a checkout find them the same way
+CONFIG_DIR = Path(str(importlib.resources.files("world4v2x").joinpath("configs")))
 
 
 class ConfigError(ValueError):
@@ -503,7 +505,7 @@ def _instantiate(cls: type, raw: dict, prefix: str, where: str):
 
 
 def resolve_config_path(name_or_path: str | Path) -> Path:
-    """A path to a YAML file, or the name of a shipped config in ``configs/`` (``demo``)."""
+    """A path to a YAML file, or the name of a shipped config in the package's ``configs/`` (``demo``)."""
     p = Path(name_or_path)
     if p.is_file():
         return p

@@ -16,7 +16,7 @@ model:
   encoder:
     pfn_channels: 32
     # the first block keeps the 0.8 m pillar resolution: 0.8 m BEV cells (a car is 6 x 2 cells),
-    # chosen on the validation split over 1.6 m cells ([2, 2, 2], `demo_coarse`), issue 9
+    # chosen on the validation split over 1.6 m cells ([2, 2, 2], `demo_coarse`)
     layer_strides: [1, 2, 2]
     layer_nums: [1, 2, 2]
     num_filters: [32, 64, 128]
@@ -37,7 +37,7 @@ train:
   # truncated BPTT with a burn-in: each clip starts from the memory the model itself carries over
   # the 3 frames before it (eval mode, no gradient), so the loss sees the older memories of the
   # test stream; models without a memory skip it. Chosen on the validation split
-  # (docs/experiments.md, 2026-12-16): sync / async AP@0.7 59.71 / 55.75 against 55.73 / 50.37
+  # (docs/experiments.md): sync / async AP@0.7 59.71 / 55.75 against 55.73 / 50.37
   # without it. Costs about 1.4x per World4V2X step.
   burn_in_frames: 3
   warmup_steps: 30

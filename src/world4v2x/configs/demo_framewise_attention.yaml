@@ -1,4 +1,4 @@
-# Control for the attention-aggregation experiment (issue 9): Model 3 (SOM on, TCE and CDR off)
+# Control for the attention-aggregation variant: Model 3 (SOM on, TCE and CDR off)
 # with AttFuse's per-cell attention aggregation of X^ instead of max pooling, so that
 # `demo_w_attention` minus this row measures what TCE + CDR add on top of the same aggregation.
 base: demo_framewise_coarse.yaml
