@@ -158,6 +158,24 @@ def test_streaming_detector_python_use(tiny_data, tmp_path):
         np.testing.assert_allclose(scores, seq[t][1], atol=1e-6)
 
 
+def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
+    """demo --train: Model 3 at 1.6 m, fine-tuned there, then every Table 2 row at 0.8 m from that
+    fine-tuned Model 3 with the same length and rate (checkpoints/demo/README.md, steps 1-3)."""
+    from world4v2x.config import load_config
+    from world4v2x.engine.demo import DEMO_ROWS, demo_recipe
+
+    steps = {st.name: st for st in demo_recipe(12, 8)}
+    assert steps["framewise_pre"].config == "demo_framewise_coarse" and steps["framewise_pre"].init_from is None
+    assert steps["framewise_coarse"].init_from == "framewise_pre"
+    rows = ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single")
+    for name in rows:
+        st = steps[name]
+        assert st.init_from == "framewise_coarse" and st.config == DEMO_ROWS[name][0]
+        assert st.overrides == steps["framewise_coarse"].overrides == ("train.epochs=8", "train.lr=0.0005")
+        assert load_config(st.config).model.encoder.layer_strides[0] == 1  # the preset's 0.8 m cells
+    assert load_config("demo_framewise_coarse").model.encoder.layer_strides[0] == 2  # 1.6 m
+
+
 def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     from world4v2x.engine.demo import TrainStep, run_demo
 

@@ -335,3 +335,35 @@ def test_new_fusion_branches_start_silent():
     ctx = FusionContext(torch.zeros(3), torch.zeros(3, dtype=torch.bool), torch.zeros(3),
                         [torch.randn(1, 8, 8, 12), torch.randn(1, 8, 8, 12)], torch.ones(1, 2, dtype=torch.bool))
     torch.testing.assert_close(s2c(x, valid, rl, ctx=ctx), ref * torch.sigmoid(torch.tensor(6.0)), rtol=1e-3, atol=1e-3)
+
+
+def test_each_method_declares_its_bandwidth_setting_and_what_may_change_on_its_weights():
+    """The engine asks the registered module; nothing about a method is listed in the engine."""
+    import torch.nn as nn
+
+    from world4v2x.engine.inference import eval_overridable
+    from world4v2x.models.comm import COMMS, bandwidth_knob, register_comm, send_keys
+
+    assert bandwidth_knob("dense", som=True) == ("model.comm.threshold", (0.0, 0.3, 0.5, 0.7, 0.9))
+    assert bandwidth_knob("dense", som=False) is None  # no observability to threshold
+    assert bandwidth_knob("where2comm", True) == ("model.comm.threshold", (0.001, 0.01, 0.05, 0.1, 0.3))
+    assert bandwidth_knob("confidence", True) == ("model.comm.threshold", (0.01, 0.05, 0.1, 0.2, 0.4))
+    assert bandwidth_knob("ermvp", True) == ("model.comm.sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5))
+    assert bandwidth_knob("select2col", True) is None and bandwidth_knob("cost", True) is None
+    assert set(send_keys()) == {"model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
+                                "model.comm.change_threshold", "model.comm.min_weight"}
+
+    # a new method: its own module and one registration line, and the engine knows its knob
+    @register_comm("test_sparse")
+    class SparseComm(nn.Module):
+        frame = "sender"
+        CONFIG_KEYS = ()
+        SEND_KEYS = ("keep_ratio",)
+        BANDWIDTH = ("keep_ratio", (0.1, 0.5))
+
+    try:
+        assert "model.comm.keep_ratio" in eval_overridable()
+        assert bandwidth_knob("test_sparse", True) == ("model.comm.keep_ratio", (0.1, 0.5))
+    finally:
+        COMMS.pop("test_sparse")
+    assert "model.comm.keep_ratio" not in eval_overridable()

@@ -406,9 +406,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--data", default="data/demo")
-    s.add_argument("--train", action="store_true", help="train the Table 2 recipe (a short version) from scratch instead of "
-                                                        "evaluating the shipped checkpoints/demo/*.pt; the comparison rows are "
-                                                        "trained by scripts/train_pretrained.sh")
+    s.add_argument("--train", action="store_true", help="train the shipped Table 2 recipe stage for stage (1.6 m Model 3, then "
+                                                        "every row at 0.8 m from it) at 3 + 2 + 2 epochs instead of 12 + 8 + 8, "
+                                                        "instead of evaluating checkpoints/demo/*.pt; the comparison rows are "
+                                                        "trained by scripts/train_rows.sh")
     s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     s.add_argument("--workers", type=COUNT, default=2, help="simulator processes")
     s.add_argument("--seed", type=NONNEG, default=0, help="simulator seed when the data folder has to be written")

@@ -18,19 +18,20 @@ from .evaluate import StreamCache, cached_stream, describe_model, refuse_existin
 
 log = logging.getLogger(__name__)
 
-# comm method -> (override key, levels)
-KNOBS = {
-    "dense": ("model.comm.threshold", (0.0, 0.3, 0.5, 0.7, 0.9)),
-    "where2comm": ("model.comm.threshold", (0.001, 0.01, 0.05, 0.1, 0.3)),
-    "confidence": ("model.comm.threshold", (0.01, 0.05, 0.1, 0.2, 0.4)),
-    "ermvp": ("model.comm.sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5)),
-}
+def knob(cfg) -> tuple | None:
+    """A trained model's bandwidth setting, ``(override key, levels)``, as its communication module
+    declares it (``BANDWIDTH``, models/comm), or None (no setting, or not a cooperative model)."""
+    from ..models.comm import bandwidth_knob
+
+    if cfg.model.mode != "cooperative":
+        return None
+    return bandwidth_knob(cfg.model.comm.method, cfg.model.som.enabled)
 
 
-def has_knob(cfg) -> bool:
-    """Whether a trained model's communication has a bandwidth setting (World4V2X's needs SOM)."""
-    c = cfg.model.comm.method
-    return c in KNOBS and (c != "dense" or cfg.model.som.enabled) and cfg.model.mode == "cooperative"
+def _with_knob() -> list[str]:
+    from ..models.comm import COMMS
+
+    return [name for name, cls in COMMS.items() if getattr(cls, "BANDWIDTH", None)]
 
 
 def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: int = 0, progress: bool = True,
@@ -45,9 +46,9 @@ def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: in
     out = {}
     for name, ck in checkpoints.items():
         _, cfg, _ = load_trained(ck, data_root=str(data))
-        if not has_knob(cfg):
+        if knob(cfg) is None:
             continue
-        key, lv = KNOBS[cfg.model.comm.method]
+        key, lv = knob(cfg)
         lv = (levels or {}).get(cfg.model.comm.method, lv)
         pts = []
         for level in lv:
@@ -102,7 +103,7 @@ def run_bandwidth_cli(checkpoints: list, data, split: str = "test", out=None, pr
     res = bandwidth_curve(named, data, split, max_frames=max_frames, progress=progress)
     if not res:
         raise ValueError(f"bandwidth: none of {', '.join(named)} has a bandwidth setting "
-                         f"(model.comm.method one of {', '.join(KNOBS)}; World4V2X's needs SOM)")
+                         f"(model.comm.method one of {', '.join(_with_knob())}; World4V2X's needs SOM)")
     out.mkdir(parents=True, exist_ok=True)
     write_json({"split": split, "setting": "async", "results": res}, out / "bandwidth.json")
     table = bandwidth_table(res)

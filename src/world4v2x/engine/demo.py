@@ -90,16 +90,17 @@ class TrainStep:
 
 
 def demo_recipe(pre_epochs: int = 3, ft_epochs: int = 2, ft_lr: float = 5e-4) -> list[TrainStep]:
-    """The training recipe of the demo rows (checkpoints/demo/README.md): a frame-wise Model 3 is
-    trained first; every cooperative row is then fine-tuned from it for the same number of steps
-    at the same learning rate, Model 3 itself included, so that rows differ only by their method
-    and no row sees more training than another. Single-agent detection trains on its own for the
-    same total length. ``demo --train`` uses a short version; the shipped checkpoints a longer one."""
+    """The training recipe of the shipped demo rows (checkpoints/demo/README.md), stage for stage,
+    at ``pre_epochs`` / ``ft_epochs`` (the shipped files: 12 / 8): a frame-wise Model 3 is
+    pre-trained at 1.6 m BEV cells and fine-tuned there (``framewise_coarse``); every Table 2 row,
+    Model 3 and single-agent detection included, is then fine-tuned from it at the preset's 0.8 m
+    cells for the same number of steps at the same learning rate (rows with a memory with the
+    preset's burn-in), so that rows differ only by their method."""
     ft = (f"train.epochs={ft_epochs}", f"train.lr={ft_lr}")
-    steps = [TrainStep("framewise_pre", "demo_framewise", (f"train.epochs={pre_epochs}",))]
-    for name in ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse"):
-        steps.append(TrainStep(name, DEMO_ROWS[name][0], ft, "framewise_pre"))
-    steps.append(TrainStep("single", "demo_single", (f"train.epochs={pre_epochs + ft_epochs}",)))
+    steps = [TrainStep("framewise_pre", "demo_framewise_coarse", (f"train.epochs={pre_epochs}",)),
+             TrainStep("framewise_coarse", "demo_framewise_coarse", ft, "framewise_pre")]
+    for name in ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single"):
+        steps.append(TrainStep(name, DEMO_ROWS[name][0], ft, "framewise_coarse"))
     return steps
 
 

@@ -11,7 +11,6 @@ import torch.nn as nn
 from ..config import Config, ConfigError, config_from_dict, config_to_dict, merge_dicts, parse_overrides
 from ..eval import postprocess
 from ..models import build_model
-from ..models.heads import decode_boxes
 from ..precision import use_channels_last
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
 
@@ -19,12 +18,17 @@ from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
 # what may change on a trained checkpoint: the setting it is evaluated in, the protocol, the
 # post-processing, how it runs. Anything else (voxel size, ranges of the grid, channels, the
 # stages ...) changes what the weights mean and is refused.
-EVAL_OVERRIDABLE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
-                    "data.use_cache", "data.gt", "data.recent_frames", "post.", "compute.", "model.cdr.inference_noise", "model.head.top_k",
-                    "train.num_workers",
-                    # bandwidth settings: what is sent, not what the weights mean (engine/bandwidth.py)
-                    "model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
-                    "model.comm.change_threshold", "model.comm.min_weight")
+# What is sent (each communication module's ``SEND_KEYS``, models/comm) may change too.
+EVAL_SAFE = ("wild.", "data.root", "data.eval_range", "data.comm_range", "data.max_agents", "data.protocol",
+             "data.use_cache", "data.gt", "data.recent_frames", "post.", "compute.", "model.cdr.inference_noise",
+             "model.head.top_k", "train.num_workers")
+
+
+def eval_overridable() -> tuple:
+    """The keys (``a.`` = every key under ``a``) an evaluation may override on a checkpoint."""
+    from ..models.comm import send_keys
+
+    return EVAL_SAFE + send_keys()
 
 
 def _flat_keys(d: dict, prefix: str = "") -> list[str]:
@@ -39,10 +43,11 @@ def check_eval_overrides(overrides: list[str], where: str) -> dict:
     """Parses ``key=value`` overrides for a trained model; refuses the keys that would change
     what its weights mean (naming them and listing what is allowed)."""
     parsed = parse_overrides(overrides)
-    bad = [k for k in _flat_keys(parsed) if not any(k == a or (a.endswith(".") and k.startswith(a)) for a in EVAL_OVERRIDABLE)]
+    allowed = eval_overridable()
+    bad = [k for k in _flat_keys(parsed) if not any(k == a or (a.endswith(".") and k.startswith(a)) for a in allowed)]
     if bad:
         raise ConfigError(f"{where}: override(s) {', '.join(bad)} would change what the trained weights mean; on a "
-                          f"checkpoint only these may change: {', '.join(a + '*' if a.endswith('.') else a for a in EVAL_OVERRIDABLE)}")
+                          f"checkpoint only these may change: {', '.join(a + '*' if a.endswith('.') else a for a in allowed)}")
     return parsed
 
 
@@ -85,7 +90,8 @@ def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndar
     """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
     p = cfg.post
     res = []
-    raw = out.boxes if out.boxes is not None else decode_boxes(out.maps, model.grid, cfg.model.head.top_k)
+    net = model.module if hasattr(model, "module") else model
+    raw = net.decode(out)
     for boxes, scores in raw:
         b, s = postprocess(
             boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),

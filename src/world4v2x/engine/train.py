@@ -7,7 +7,6 @@ gradients. One DDP forward per step: the whole clip runs inside ``ClipObjective.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -19,9 +18,7 @@ import torch.nn as nn
 
 from ..config import Config, save_config
 from ..data import ClipDataset, CoopDataset, DatasetError, collate_clips
-from ..losses import detection_loss
 from ..models import build_model
-from ..models.heads import batch_targets
 from ..precision import describe as describe_precision
 from ..precision import autocast, full_precision, use_bf16
 from .checkpoint import CheckpointError, init_from_checkpoint, load_checkpoint, load_model_state, save_checkpoint
@@ -90,19 +87,14 @@ class ClipObjective(nn.Module):
 
     def _clip_from(self, steps: list, state, fp32=None) -> dict:
         """The clip's mean loss from ``state`` (None: an empty memory)."""
-        cfg, net = self.cfg, self.model
+        net = self.model
         fp32 = fp32 or (lambda: full_precision(steps[0].pillars.device))
         terms = {}
         for batch in steps:
             out = net(batch, state)
             state = out.state
-            with fp32():  # the loss in fp32
-                tg = batch_targets(batch.gt_boxes, batch.gt_mask, net.grid, batch.gt_boxes.shape[1] + 1,
-                                   cfg.model.head.min_overlap, cfg.model.head.min_radius)
-                loss = detection_loss(out.maps, tg, **dataclasses.asdict(cfg.loss))
-            if out.denoise_loss is not None:
-                loss["denoise"] = cfg.model.cdr.denoise_loss_weight * out.denoise_loss
-                loss["total"] = loss["total"] + loss["denoise"]
+            with fp32():  # the loss in fp32; the model owns it (its head assigns the targets)
+                loss = net.get_loss(out, batch)
             for k, v in loss.items():
                 terms[k] = terms.get(k, 0.0) + v / len(steps)
         return terms

@@ -12,6 +12,7 @@ single), ``mode: early`` gets one merged point cloud per sample from the data la
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -26,7 +27,7 @@ from ..precision import autocast, full_precision, use_bf16, use_channels_last
 from .comm import CommContext, build_comm
 from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
-from .heads import BEVGrid, CenterPointHead, decode_boxes
+from .heads import BEVGrid, CenterPointHead
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
 from .refine import DDIMScheduler, build_denoiser
@@ -150,11 +151,28 @@ class World4V2X(nn.Module):
         if self.belief_to_head is not None:
             nn.init.zeros_(self.belief_to_head.weight)
             nn.init.zeros_(self.belief_to_head.bias)
-        self.head = CenterPointHead(in_channels=ch, channels=m.head.channels)
+        self.head = CenterPointHead(in_channels=ch, channels=m.head.channels, min_overlap=m.head.min_overlap,
+                                    min_radius=m.head.min_radius, loss_weights=dataclasses.asdict(cfg.loss),
+                                    top_k=m.head.top_k)
         self.precision = cfg.compute.precision
         self.channels_last = cfg.compute.channels_last
         self._state: WorldState | None = None
         self.timer = StageTimer()
+
+    # ------------------------------------------------------------------------------------------
+    def get_loss(self, out: "ModelOutput", batch: CoopBatch) -> dict:
+        """One frame's training loss: the head's detection loss against the batch's GT, plus the
+        weighted denoising term where CDR reports one. A dict of terms with ``total``."""
+        loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid)
+        if out.denoise_loss is not None:
+            loss["denoise"] = self.cdr_cfg.denoise_loss_weight * out.denoise_loss
+            loss["total"] = loss["total"] + loss["denoise"]
+        return loss
+
+    def decode(self, out: "ModelOutput") -> list:
+        """Per sample (boxes (K, 7), scores (K,)) before post-processing, ego frame: late fusion's
+        merged boxes, else the head's decoding of the maps."""
+        return out.boxes if out.boxes is not None else self.head.decode(out.maps, self.grid)
 
     # ------------------------------------------------------------------------------------------
     def forward(self, batch: CoopBatch, state: WorldState | None = None) -> ModelOutput:
@@ -406,7 +424,7 @@ class World4V2X(nn.Module):
                          channels_last=use_channels_last(self.channels_last, self.precision, batch.pillars.device)).float()
         x, m, _ = self.som(x)
         maps = {k: v.float() for k, v in self.head(x).items()}
-        dets = decode_boxes(maps, self.grid, self.top_k)
+        dets = self.head.decode(maps, self.grid)
         starts = self._ego_rows(batch).tolist()
         boxes, messages = [], []
         for b, (s, n) in enumerate(zip(starts, batch.record_len.tolist())):

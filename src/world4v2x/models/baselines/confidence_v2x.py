@@ -25,6 +25,7 @@ class ConfidenceComm(ConfidenceSelectComm):
     """The sent cells carry their confidence value too (the receiver's gate reads it)."""
 
     send_confidence = True
+    BANDWIDTH = ("threshold", (0.01, 0.05, 0.1, 0.2, 0.4))
 
     def __init__(self, *, channels: int, som: bool, threshold: float = 0.05, smooth_sigma: float = 1.0):
         super().__init__(channels=channels, som=som, threshold=threshold, smooth_sigma=smooth_sigma)

@@ -33,6 +33,7 @@ class CoSTComm(nn.Module):
     frame = "ego"
     stateful = True
     CONFIG_KEYS = ("change_threshold",)
+    SEND_KEYS = ("change_threshold",)
 
     def __init__(self, *, channels: int, som: bool, change_threshold: float = 0.2):
         super().__init__()

@@ -54,6 +54,8 @@ def dpc_knn(tokens: torch.Tensor, n_centres: int, k: int) -> torch.Tensor:
 class ERMVPComm(nn.Module):
     frame = "sender"
     CONFIG_KEYS = ("sample_ratio", "cluster_ratio", "cluster_k")
+    SEND_KEYS = ("sample_ratio", "cluster_ratio")
+    BANDWIDTH = ("sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5))
 
     def __init__(self, *, channels: int, som: bool, sample_ratio: float = 0.2, cluster_ratio: float = 0.2,
                  cluster_k: int = 10):

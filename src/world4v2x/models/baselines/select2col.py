@@ -32,6 +32,8 @@ from .where2comm import MultiScaleAttentionFusion, identity_merge
 class Select2ColComm(nn.Module):
     frame = "ego"
     CONFIG_KEYS = ("threshold", "smooth_sigma", "min_weight")
+    SEND_KEYS = ("threshold", "min_weight")
+    BANDWIDTH = None
 
     def __init__(self, *, channels: int, som: bool, threshold: float = 0.01, smooth_sigma: float = 1.0,
                  min_weight: float = 0.0):

@@ -7,7 +7,10 @@ can compute); ``frame = "ego"`` runs after it, in the ego frame, and also gets t
 the warped maps (``ctx.valid``) and a receiver memory (``ctx.memory``). The ego's own map is
 never changed. Each module reports the ``Message`` of every non-ego row; evaluation counts them.
 Register with ``@register_comm("name")``; a module reads only the ``model.comm`` keys it lists in
-``CONFIG_KEYS``.
+``CONFIG_KEYS``. A module also declares what may change on trained weights: ``SEND_KEYS``, the
+keys that change only what is sent (an evaluation may override them), and ``BANDWIDTH``, its
+bandwidth setting as (key, levels of the AP-against-bandwidth curve) or None; ``stateful`` when
+the receiver keeps state from frame to frame (the training burn-in then applies).
 """
 
 from __future__ import annotations
@@ -23,6 +26,25 @@ from ...interfaces import CoopBatch, Message, feature_message
 from ..registry import registrar
 
 COMMS: dict = {}
+
+
+def send_keys() -> tuple:
+    """Every registered module's ``SEND_KEYS`` as ``model.comm.<key>`` (what an evaluation may
+    override on a trained checkpoint: what is sent, not what the weights mean)."""
+    keys = []
+    for cls in COMMS.values():
+        keys += [f"model.comm.{k}" for k in getattr(cls, "SEND_KEYS", ()) if f"model.comm.{k}" not in keys]
+    return tuple(keys)
+
+
+def bandwidth_knob(method: str, som: bool) -> tuple | None:
+    """``(model.comm.<key>, levels)`` of a method's bandwidth setting, or None: the module's
+    ``BANDWIDTH`` (the dense map's needs SOM)."""
+    cls = COMMS.get(method)
+    knob = getattr(cls, "BANDWIDTH", None)
+    if knob is None or (method == "dense" and not som):
+        return None
+    return f"model.comm.{knob[0]}", tuple(knob[1])
 
 
 register_comm = registrar(COMMS, "communication")
@@ -111,6 +133,8 @@ class ConfidenceSelectComm(nn.Module):
 
     frame = "sender"
     CONFIG_KEYS = ("threshold", "smooth_sigma")
+    SEND_KEYS = ("threshold",)
+    BANDWIDTH = ("threshold", (0.001, 0.01, 0.05, 0.1, 0.3))
     send_confidence = False
 
     def __init__(self, *, channels: int, som: bool, threshold: float = 0.01, smooth_sigma: float = 1.0):
@@ -143,6 +167,8 @@ class DenseComm(nn.Module):
 
     frame = "sender"
     CONFIG_KEYS = ("threshold",)
+    SEND_KEYS = ("threshold",)
+    BANDWIDTH = ("threshold", (0.0, 0.3, 0.5, 0.7, 0.9))  # needs SOM: without it there is no M to threshold
 
     def __init__(self, *, channels: int, som: bool, threshold: float = 0.0):
         super().__init__()

@@ -1,16 +1,26 @@
-"""CenterPoint head (vehicle class): heatmap, sub-cell offset, z, log-size, sin/cos yaw."""
+"""CenterPoint head (vehicle class): heatmap, sub-cell offset, z, log-size, sin/cos yaw. The head
+owns its method: it assigns its targets and returns its loss (``get_loss``, OpenPCDet's shape) and
+decodes its boxes (``decode``)."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
 
+from ...losses import detection_loss
+from .decode import decode_boxes
+from .targets import BEVGrid, batch_targets
+
 HEAD_CHANNELS = {"heatmap": 1, "offset": 2, "z": 1, "size": 3, "rot": 2}
 
 
 class CenterPointHead(nn.Module):
-    def __init__(self, *, in_channels: int, channels: int = 64):
+    def __init__(self, *, in_channels: int, channels: int = 64, min_overlap: float = 0.1, min_radius: int = 2,
+                 loss_weights: dict | None = None, top_k: int = 100):
         super().__init__()
+        self.min_overlap, self.min_radius, self.top_k = min_overlap, min_radius, top_k
+        self.loss_weights = dict(loss_weights or {"heatmap_weight": 1.0, "offset_weight": 1.0, "z_weight": 1.0,
+                                                  "size_weight": 1.0, "rot_weight": 1.0})
         self.shared = nn.Sequential(nn.Conv2d(in_channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU())
         self.heads = nn.ModuleDict()
         for name, out in HEAD_CHANNELS.items():
@@ -30,3 +40,14 @@ class CenterPointHead(nn.Module):
         """(n, D, H, W) -> (n, 1, H, W) heatmap logits only: the single-agent confidence map
         that Where2comm-style communication computes on each agent's own map."""
         return self.heads["heatmap"](self.shared(x))
+
+    def get_loss(self, maps: dict, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid) -> dict:
+        """The CenterPoint loss of ``maps`` against padded GT boxes (B, G, 7) with mask (B, G):
+        targets assigned on ``grid`` (CornerNet radius, ``min_overlap`` / ``min_radius``), then the
+        weighted focal + L1 terms; a dict of terms with ``total``."""
+        tg = batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius)
+        return detection_loss(maps, tg, **self.loss_weights)
+
+    def decode(self, maps: dict, grid: BEVGrid) -> list:
+        """Raw maps -> per sample (boxes (K, 7), scores (K,)): the ``top_k`` heatmap peaks."""
+        return decode_boxes(maps, grid, self.top_k)
