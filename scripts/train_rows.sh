@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The fine-tuning stage of the shipped recipe (checkpoints/demo/README.md) for a list of rows, one
+# training at a time: each row's config is fine-tuned from the same start (the 1.6 m Model 3,
+# checkpoints/demo/framewise_coarse.pt) for FT epochs (760 steps) at lr 5e-4 with seed SEED; rows
+# that carry state from frame to frame get the 3-frame burn-in of src/world4v2x/configs/demo.yaml. A row cut
+# short by MINUTES (per call) is resumed from its latest.pt by the next call; a finished row is
+# exported to OUT/<row>_s<SEED>/<row>.pt and skipped afterwards.
+#   ROWS="attfuse cost" SEED=0 MINUTES=60 bash scripts/train_rows.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+ROWS=${ROWS:-"attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention"}
+SEED=${SEED:-0}
+FT=${FT:-8}
+START=${START:-checkpoints/demo/framewise_coarse.pt}
+OUT=${OUT:-runs/table1}
+DATA=${DATA:-data/demo}
+MINUTES=${MINUTES:-}
+PY=.venv/bin/python
+W=".venv/bin/world4v2x -q"
+budget=(); [ -n "$MINUTES" ] && budget=(--max-minutes "$MINUTES")
+finished() {  # 0 when RUN/latest.pt holds the last step of its schedule
+  "$PY" - "$1/latest.pt" <<'PY'
+import sys, torch
+ck = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
+info = (ck.get("extra") or {}).get("train") or ck.get("train") or {}
+sys.exit(0 if info and info.get("steps") == info.get("total_steps") else 1)
+PY
+}
+mkdir -p "$OUT"
+for name in $ROWS; do
+  cfg=demo_$name; [ "$name" = world4v2x ] && cfg=demo
+  run="$OUT/${name}_s$SEED"
+  [ -f "$run/$name.pt" ] && { echo "$name seed $SEED: done ($run/$name.pt)"; continue; }
+  t0=$(date +%s)
+  if [ -f "$run/latest.pt" ] && finished "$run"; then
+    :  # trained to its last step already: only the export is missing
+  elif [ -f "$run/latest.pt" ]; then
+    $W train --resume "$run" "${budget[@]}"
+  else
+    $W train "$cfg" --out "$run" --force "${budget[@]}" data.root="$DATA" train.init_from="$START" \
+        train.epochs="$FT" train.lr=0.0005 train.seed="$SEED"
+  fi
+  echo "$name seed $SEED: $(( ($(date +%s) - t0) / 60 )) min this call" | tee -a "$OUT/minutes.log"
+  if finished "$run"; then
+    "$PY" -m world4v2x.engine.export "$run/latest.pt" "$run/$name.pt"
+  else
+    echo "$name seed $SEED: stopped by the time budget; call again to resume"; exit 3
+  fi
+done
