@@ -31,7 +31,8 @@ def _pcd(path, body=b"1 2 3 0\n4 5 6 65536\n", **kw):
     return path
 
 
-@pytest.mark.parametrize("kw, body, match", [
+# (header edits, body, expected message): also run through the CLI with a loader worker (test_cli_errors)
+PCD_CASES = [
     ({"n": 3, "w": 3}, None, "header promises 3 points"),
     ({"w": 3}, None, "WIDTH x HEIGHT = 3 but POINTS = 2"),
     ({"sizes": "4 4 4"}, None, "different lengths"),
@@ -47,7 +48,10 @@ def _pcd(path, body=b"1 2 3 0\n4 5 6 65536\n", **kw):
     ({"data": "binary"}, b"\x00" * 20, "binary body is 20 bytes, 32 expected"),
     ({"data": "binary"}, b"\x00" * 48, "binary body is 48 bytes, 32 expected"),
     ({"fields": "x y z intensity", "types": "F F F F"}, b"1 2 3 0.5\n4 5 6 nan\n", "NaN or infinite intensity"),
-])
+]
+
+
+@pytest.mark.parametrize("kw, body, match", PCD_CASES)
 def test_pcd_header_and_body_must_agree(tmp_path, kw, body, match):
     p = _pcd(tmp_path / "000001.pcd", body=body if body is not None else b"1 2 3 0\n4 5 6 65536\n", **kw)
     with pytest.raises(PCDError) as err:
@@ -87,7 +91,7 @@ def _meta(tmp_path, change):
     return p
 
 
-@pytest.mark.parametrize("change, match", [
+YAML_CASES = [
     (lambda m: m.pop("lidar_pose"), "missing key 'lidar_pose'"),
     (lambda m: m.update(lidar_pose=[1, 2, 3]), "'lidar_pose' must be 6 numbers"),
     (lambda m: m.update(lidar_pose=[1, 2, float("nan"), 0, 0, 0]), "'lidar_pose' holds NaN"),
@@ -96,7 +100,10 @@ def _meta(tmp_path, change):
     (lambda m: m["vehicles"][5].update(angle=[0, 0]), "vehicle 5 'angle' must be 3 numbers"),
     (lambda m: m["vehicles"][5].update(location=[1, float("inf"), 0]), "vehicle 5 'location' holds NaN or infinite"),
     (lambda m: m["vehicles"][5].update(extent=[2, -1, 0.8]), "vehicle 5 'extent' must be positive"),
-])
+]
+
+
+@pytest.mark.parametrize("change, match", YAML_CASES)
 def test_frame_yaml_fields_are_checked(tmp_path, change, match):
     with pytest.raises(DatasetError) as err:
         load_meta(_meta(tmp_path, change), use_cache=False)

@@ -19,6 +19,8 @@ from world4v2x.data.dataset import DatasetError
 from world4v2x.engine.checkpoint import save_checkpoint
 from world4v2x.models import build_model
 
+from test_bad_input_files import PCD_CASES, YAML_CASES, _meta, _pcd  # noqa: E402  (the same cases, via the CLI)
+
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tiny_data, tmp_path_factory):
@@ -101,6 +103,37 @@ def test_a_reader_error_in_a_loader_worker_is_one_line(tiny_data, tiny_ckpt, tmp
     with pytest.raises(DatasetError):
         main(["-q", "-v", *args])
     assert "in the loader worker" in capsys.readouterr().err
+
+
+def _eval_with_a_worker(ckpt, root, out):
+    return ["-q", "eval", str(ckpt), "--data", str(root), "--setting", "sync", "--out", str(out), "train.num_workers=1"]
+
+
+@pytest.mark.parametrize("case", range(len(PCD_CASES)))
+def test_every_bad_pcd_case_through_the_cli_with_a_worker(tiny_data, tiny_ckpt, tmp_path, capsys, case):
+    """Each PCD case of test_bad_input_files, met in a loader worker: one line, exit 2."""
+    kw, body, match = PCD_CASES[case]
+    root, scn, stem = _test_copy(tiny_data, tmp_path)
+    for d in _agents(scn):
+        _pcd(d / f"{stem}.pcd", body=body if body is not None else b"1 2 3 0\n4 5 6 65536\n", **kw)
+    rc = main(_eval_with_a_worker(tiny_ckpt, root, tmp_path / "ev"))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"{stem}.pcd" in err and match in err, err
+
+
+@pytest.mark.parametrize("case", range(len(YAML_CASES)))
+def test_every_bad_frame_yaml_case_through_the_cli_with_a_worker(tiny_data, tiny_ckpt, tmp_path, capsys, case):
+    """Each frame-yaml case of test_bad_input_files, met in a loader worker: one line, exit 2."""
+    change, match = YAML_CASES[case]
+    root, scn, stem = _test_copy(tiny_data, tmp_path)
+    bad = _meta(tmp_path, change).read_text()
+    for d in _agents(scn):
+        (d / f"{stem}.yaml").write_text(bad)
+    rc = main(_eval_with_a_worker(tiny_ckpt, root, tmp_path / "ev"))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"{stem}.yaml" in err and match in err, err
 
 
 def test_unwrap_keeps_a_plain_error_and_reads_a_wrapped_one():
