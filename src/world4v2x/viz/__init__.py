@@ -65,6 +65,20 @@ def _draw_agents(ax, agents):
         ax.plot(x, y, marker=style[0], color=style[1], ms=7, mec="white", ls="none", label=kind)
 
 
+def draw_outcome(ax, gt, pred, tp, missed, agents, extent, lw: float = 0.9) -> None:
+    """Missed GT dashed blue, true positives green, false positives red, the agents marked; the
+    view cropped to ``extent`` (metres, ego frame). The matched GT is the caller's to draw."""
+    for c in boxes_to_bev_corners(gt[missed]):
+        poly = np.vstack([c, c[:1]])
+        ax.plot(poly[:, 0], poly[:, 1], color="tab:blue", lw=0.9, ls="--")
+    _draw_boxes(ax, pred[tp], "tab:green", lw)
+    _draw_boxes(ax, pred[~tp], "tab:red", lw)
+    _draw_agents(ax, agents)
+    ax.set_xlim(extent[0], extent[3])
+    ax.set_ylim(extent[1], extent[4])
+    ax.set_aspect("equal")
+
+
 def plot_detection_sequence(rows, path, extent, iou: float = 0.5) -> None:
     """Figure 5 style: rows = methods, columns = consecutive frames, in the ego frame (metres).
 
@@ -84,15 +98,7 @@ def plot_detection_sequence(rows, path, extent, iou: float = 0.5) -> None:
             pred = np.asarray(fr["pred"]).reshape(-1, 7)
             gt = np.asarray(fr["gt"]).reshape(-1, 7)
             _draw_boxes(ax, gt[~missed], "lightgray", 0.8)
-            for k, c in enumerate(boxes_to_bev_corners(gt[missed])):
-                poly = np.vstack([c, c[:1]])
-                ax.plot(poly[:, 0], poly[:, 1], color="tab:blue", lw=0.9, ls="--")
-            _draw_boxes(ax, pred[tp], "tab:green", 0.9)
-            _draw_boxes(ax, pred[~tp], "tab:red", 0.9)
-            _draw_agents(ax, fr.get("agents", []))
-            ax.set_xlim(extent[0], extent[3])
-            ax.set_ylim(extent[1], extent[4])
-            ax.set_aspect("equal")
+            draw_outcome(ax, gt, pred, tp, missed, fr.get("agents", []), extent)
             ax.tick_params(labelsize=6)
             if i == n_r - 1:
                 ax.set_xlabel("x (m, ego frame)", fontsize=7)

@@ -15,8 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from ..geometry import boxes_to_bev_corners  # noqa: E402
-from . import _draw_agents, _draw_boxes, classify_detections  # noqa: E402
+from . import _draw_agents, _draw_boxes, classify_detections, draw_outcome  # noqa: E402
 
 # GT colours by visibility class (data.gt: all), in the order of data.dataset.GT_CLASSES
 CLASS_COLORS = {"visible": "0.55", "occluded_recent": "tab:orange", "unseen": "tab:purple", "cav": "tab:cyan"}
@@ -66,15 +65,7 @@ def draw_frame(frame: dict, extent, classes=None, iou: float = 0.5, maps: dict |
             _draw_boxes(ax, gt[sel], CLASS_COLORS.get(name, "0.55"), 0.8)
     else:
         _draw_boxes(ax, gt[~missed], "0.55", 0.8)
-    for c in boxes_to_bev_corners(gt[missed]):
-        poly = np.vstack([c, c[:1]])
-        ax.plot(poly[:, 0], poly[:, 1], color="tab:blue", lw=0.9, ls="--")
-    _draw_boxes(ax, pred[tp], "tab:green", 1.0)
-    _draw_boxes(ax, pred[~tp], "tab:red", 1.0)
-    _draw_agents(ax, frame.get("agents", []))
-    ax.set_xlim(extent[0], extent[3])
-    ax.set_ylim(extent[1], extent[4])
-    ax.set_aspect("equal")
+    draw_outcome(ax, gt, pred, tp, missed, frame.get("agents", []), extent, lw=1.0)
     ax.set_xlabel("x (m, ego frame)", fontsize=8)
     ax.set_ylabel("y (m)", fontsize=8)
     ax.tick_params(labelsize=7)
