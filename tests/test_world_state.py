@@ -210,3 +210,32 @@ def test_kept_runs_serve_visibility_sweeps_and_bandwidth_exactly(tiny_data, tmp_
     short.put(ck, model, c, "test", w, run_stream(model, c, "test", w, progress=False, max_frames=2), max_frames=2)
     assert short.get(ck, model, c, "test", w) is None and short.get(ck, model, c, "test", w, max_frames=3) is None
     assert [f["frame"] for f in short.get(ck, model, c, "test", w, max_frames=1)["frames"]] == [run["frames"][0]["frame"]]
+
+
+def test_stats_counts_the_visibility_classes_and_points_per_box(tiny_data, tmp_path, capsys):
+    """`world4v2x stats`: the classes partition the in-range vehicles (CAVs apart), the standard GT
+    count equals the evaluation's, and every standard GT box holds at least one point (the
+    protocol lists only vehicles some member agent's LiDAR hits)."""
+    from world4v2x.cli import main
+    from world4v2x.data.stats import split_stats
+
+    cfg = _cfg(tiny_data)
+    s = split_stats(cfg, "test")
+    assert s["vehicles_in_range"] == s["visible"] + s["occluded_recent"] + s["unseen"] and s["world_state"]
+    ds = CoopDataset(cfg.data, cfg.wild, "test")
+    n_gt = sum(len(ds.sample(scn, t, ego).gt_boxes) for scn, t, ego in ds.stream())
+    assert s["gt_boxes"] == n_gt and s["frames"] == sum(len(x) for x in ds.scenarios)
+    assert s["points_per_gt_box"]["min"] >= 1
+    out = tmp_path / "stats.json"
+    assert main(["-q", "stats", str(tiny_data), "--config", "tiny", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc) == {"train", "validate", "test"} and doc["test"]["vehicles_in_range"] == s["vehicles_in_range"]
+    assert "occluded_recent" in capsys.readouterr().out
+    assert main(["-q", "stats", str(tiny_data), "--config", "tiny", "--json", str(out)]) == 2  # not replaced
+    # real data (no world state): the classes are not measured, the rest is
+    root = tmp_path / "real"
+    shutil.copytree(tiny_data / "test", root / "test")
+    for f in (root / "test").glob("*/world_state.json"):
+        f.unlink()
+    r = split_stats(_cfg(root), "test")
+    assert r["vehicles_in_range"] is None and r["gt_boxes"] == n_gt

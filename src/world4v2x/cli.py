@@ -38,6 +38,22 @@ def _cmd_prepare(a) -> int:
     return 0
 
 
+def _cmd_stats(a) -> int:
+    from .config import load_config
+    from .data.stats import dataset_stats, stats_table
+    from .engine.evaluate import write_json
+
+    if a.json and Path(a.json).exists() and not a.force:
+        print(f"error: {a.json} already exists; pass --force to replace it, or choose another --json", file=sys.stderr)
+        return 2
+    cfg = load_config(a.config, [f"data.root={a.dataset}"])
+    stats = dataset_stats(cfg, a.splits.split(",") if a.splits else None)
+    print(stats_table(stats))
+    if a.json:
+        write_json(stats, a.json)
+    return 0
+
+
 def _cmd_show_frame(a) -> int:
     from .config import load_config
     from .data import CoopDataset
@@ -318,6 +334,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("prepare", help="one-time binary cache (.npz points, .json yaml) used while it matches its source's content")
     s.add_argument("dataset", help="dataset root")
     s.set_defaults(fn=_cmd_prepare)
+
+    s = sub.add_parser("stats", help="per split: GT per frame, in-range vehicles by visibility class, points per box, agents")
+    s.add_argument("dataset", help="dataset root")
+    s.add_argument("--config", default="demo", help="config for the ranges and the agent rule (default: demo)")
+    s.add_argument("--splits", default=None, help="comma-separated subset of train,validate,test (default: those present)")
+    s.add_argument("--json", default=None, help="also write the figures here")
+    s.add_argument("--force", action="store_true", help="replace an existing --json file")
+    s.set_defaults(fn=_cmd_stats)
 
     s = sub.add_parser("show-frame", help="PNG of one cooperative frame: all agents' points in the ego frame, GT, agents")
     s.add_argument("dir", help="dataset root")

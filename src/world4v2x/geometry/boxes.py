@@ -114,3 +114,20 @@ def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
     yaw = boxes[:, 6] + torch.atan2(t[1, 0], t[0, 0])
     return torch.cat([centre, boxes[:, 3:6], yaw[:, None]], dim=1)
+
+
+def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N, 3+) points and (M, 7) boxes ``x y z dx dy dz yaw`` in one frame -> (M,) how many
+    points lie inside each box (its footprint rotated by yaw, and its height)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    pts = np.asarray(points, np.float64)
+    if not len(boxes) or not len(pts):
+        return np.zeros(len(boxes), np.int64)
+    d = pts[None, :, :3] - boxes[:, None, :3]  # (M, N, 3)
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    inside = ((np.abs(lx) <= boxes[:, None, 3] / 2) & (np.abs(ly) <= boxes[:, None, 4] / 2)
+              & (np.abs(d[..., 2]) <= boxes[:, None, 5] / 2))
+    return inside.sum(axis=1)
+

@@ -1,0 +1,78 @@
+"""``world4v2x stats``: what a dataset holds, per split: ground truth per frame (the field's
+protocol), the vehicles within the ego's evaluation range by visibility class (the classes of
+``--gt all``; CAVs counted apart), LiDAR points per GT box and agents per frame. Read in the sync
+setting with the test ego of each scenario (the evaluation stream)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..geometry import points_in_boxes, relative_transform, transform_points
+from .dataset import GT_CLASSES, SPLITS, WORLD_STATE_FILE, CoopDataset, index_split
+
+
+def _summary(values) -> dict:
+    v = np.asarray(values, np.float64)
+    if not len(v):
+        return {"mean": None, "median": None, "min": None, "max": None}
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "min": float(v.min()), "max": float(v.max())}
+
+
+def split_stats(cfg: Config, split: str) -> dict:
+    """One split's figures (see the module docstring); the visibility classes where every
+    scenario has a world state, else None for them."""
+    sync = dataclasses.replace(cfg.wild, setting="sync")
+    scenarios = index_split(cfg.data.root, split)
+    has_world = all((s.path / WORLD_STATE_FILE).is_file() for s in scenarios)
+    std = CoopDataset(dataclasses.replace(cfg.data, gt="visible"), sync, split)
+    every = CoopDataset(dataclasses.replace(cfg.data, gt="all"), sync, split) if has_world else None
+    gt_per_frame, agents, points = [], [], []
+    classes = dict.fromkeys(GT_CLASSES, 0)
+    for scn, t, ego in std.stream():
+        s = std.sample(scn, t, ego, sync)
+        gt_per_frame.append(len(s.gt_boxes))
+        agents.append(len(s.agents))
+        if len(s.gt_boxes):
+            ego_pose = s.agents[0].pose
+            clouds = [transform_points(a.points, relative_transform(a.pose, ego_pose)) for a in s.agents if len(a.points)]
+            if clouds:
+                points.extend(points_in_boxes(np.concatenate(clouds), s.gt_boxes).tolist())
+        if every is not None:
+            for c in every.sample(scn, t, ego, sync).gt_class.tolist():
+                classes[GT_CLASSES[c]] += 1
+    out = {"scenarios": len(scenarios), "frames": len(gt_per_frame), "gt_per_frame": _summary(gt_per_frame),
+           "gt_boxes": int(sum(gt_per_frame)), "points_per_gt_box": _summary(points), "agents_per_frame": _summary(agents),
+           "world_state": has_world}
+    if has_world:
+        in_range = sum(classes[c] for c in GT_CLASSES if c != "cav")
+        out.update({"vehicles_in_range": in_range, **{c: classes[c] for c in GT_CLASSES if c != "cav"},
+                    "cavs_in_range": classes["cav"],
+                    "occluded_recent_fraction": classes["occluded_recent"] / in_range if in_range else None})
+    else:
+        out.update({"vehicles_in_range": None, "visible": None, "occluded_recent": None, "unseen": None})
+    return out
+
+
+def dataset_stats(cfg: Config, splits=None) -> dict:
+    """Every split present under ``cfg.data.root`` (or those named) -> {split: split_stats}."""
+    root = Path(cfg.data.root)
+    names = splits or [s for s in SPLITS if (root / s).is_dir()]
+    return {s: split_stats(cfg, s) for s in names}
+
+
+def stats_table(stats: dict) -> str:
+    lines = ["| split | scenarios | frames | GT / frame | vehicles in range | visible | occluded_recent | unseen | "
+             "occluded_recent % | points / GT box (median) | agents / frame |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for split, s in stats.items():
+        f = lambda v: "-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v))  # noqa: E731
+        frac = s.get("occluded_recent_fraction")
+        lines.append(f"| {split} | {s['scenarios']} | {s['frames']} | {f(s['gt_per_frame']['mean'])} | "
+                     f"{f(s['vehicles_in_range'])} | {f(s['visible'])} | {f(s['occluded_recent'])} | {f(s['unseen'])} | "
+                     f"{'-' if frac is None else f'{100 * frac:.1f}'} | {f(s['points_per_gt_box']['median'])} | "
+                     f"{f(s['agents_per_frame']['mean'])} |")
+    return "\n".join(lines) + "\n"
