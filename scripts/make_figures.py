@@ -19,32 +19,22 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def bev_frame(data: Path, out: Path, frame: int, ckpt: Path) -> None:
-    import torch
     from PIL import Image
 
-    from world4v2x.data import CoopDataset, StreamDataset, collate
+    from world4v2x.data import CoopDataset
     from world4v2x.data.dataset import GT_CLASSES
-    from world4v2x.engine.animate import _points_and_agents
+    from world4v2x.engine.animate import stream_scenario
     from world4v2x.engine.evaluate import wild_for
-    from world4v2x.engine.inference import boxes_from_output, load_trained
+    from world4v2x.engine.inference import load_trained
     from world4v2x.viz.animation import draw_frame
 
     model, cfg, _ = load_trained(ckpt, data_root=str(data), device="cpu")
     wild = wild_for(cfg, "async")
     base = CoopDataset(cfg.data, wild, "test")
-    scn = base.scenarios[0]
-    stream = StreamDataset(base, cfg, wild, scenario=scn.name)
-    model.reset()
-    with torch.no_grad():
-        for i in range(min(frame + 1, len(stream))):  # the memory is carried up to the frame drawn
-            fin = stream[i]
-            o = model.step(collate([fin]))
-    (boxes, scores), = boxes_from_output(o, model, cfg)
-    scn_, t, ego = stream.items[min(frame, len(stream) - 1)]
-    pts, agents = _points_and_agents(base.sample(scn_, t, ego, wild))
-    img = draw_frame({"points": pts, "agents": agents, "gt": fin.gt_boxes, "gt_class": fin.gt_class, "pred": boxes,
-                      "scores": scores, "title": f"World4V2X, {scn.name} frame {scn.stems[t]} (async)"},
-                     cfg.data.eval_range, GT_CLASSES if fin.gt_class is not None else None)
+    # the memory is carried up to the frame drawn: stream the scenario's first frame + 1 frames
+    *_, (shown, _) = stream_scenario(model, cfg, base, base.scenarios[0], wild, max_frames=frame + 1)
+    shown["title"] = f"World4V2X, {shown['title']}"
+    img = draw_frame(shown, cfg.data.eval_range, GT_CLASSES if shown["gt_class"] is not None else None)
     Image.fromarray(img).save(out / "bev_frame.png")
 
 

@@ -47,6 +47,32 @@ def _points_and_agents(sample, max_points: int = 40000):
     return pts, agents
 
 
+def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 0, maps: bool = False):
+    """Streams one scenario as evaluation does (memory reset at its start, carried frame to frame)
+    and yields per frame (the frame to draw: points, agents, GT, detections, title; the maps M^
+    and |h| with ``maps``, else None)."""
+    stream = StreamDataset(base, cfg, wild, scenario=scn.name)
+    n = len(stream) if not max_frames else min(max_frames, len(stream))
+    dev = next(model.parameters()).device
+    model.eval()
+    model.reset()
+    with torch.no_grad():
+        for i in range(n):
+            fin = stream[i]
+            out = model.step(collate([fin]).to(dev))
+            (boxes, scores), = boxes_from_output(out, model, cfg)
+            _, t, ego = stream.items[i]
+            pts, agents = _points_and_agents(base.sample(scn, t, ego, wild))
+            fmaps = None
+            if maps:
+                fmaps = {"observability M^": out.m_hat[0, 0].float().cpu().numpy()}
+                if out.belief is not None:
+                    fmaps["belief |h| (mean over channels)"] = out.belief[0].abs().mean(0).float().cpu().numpy()
+            yield ({"points": pts, "agents": agents, "gt": fin.gt_boxes, "gt_class": fin.gt_class, "pred": boxes,
+                    "scores": scores, "title": f"{scn.name} frame {scn.stems[t]}  t = {0.1 * t:.1f} s ({wild.setting})"},
+                   fmaps)
+
+
 def animate(source, data, out, split: str = "test", scenario: str | None = None, setting: str = "async",
             maps: bool = False, max_frames: int = 0, overrides=None, progress: bool = True) -> Path:
     """``source``: a checkpoint / run folder, or an evaluation folder with saved predictions
@@ -61,28 +87,9 @@ def animate(source, data, out, split: str = "test", scenario: str | None = None,
     wild = wild_for(cfg, setting)
     base = CoopDataset(cfg.data, wild, split)
     scn = _pick(base, scenario)
-    stream = StreamDataset(base, cfg, wild, scenario=scn.name)
-    n = len(stream) if not max_frames else min(max_frames, len(stream))
     classes = GT_CLASSES if cfg.data.gt != "visible" else None
-    dev = next(model.parameters()).device
-    model.eval()
-    model.reset()
-    images = []
-    with torch.no_grad():
-        for i in range(n):
-            fin = stream[i]
-            out_ = model.step(collate([fin]).to(dev))
-            (boxes, scores), = boxes_from_output(out_, model, cfg)
-            scn_, t, ego = stream.items[i]
-            pts, agents = _points_and_agents(base.sample(scn_, t, ego, wild))
-            fmaps = None
-            if maps:
-                fmaps = {"observability M^": out_.m_hat[0, 0].float().cpu().numpy()}
-                if out_.belief is not None:
-                    fmaps["belief |h| (mean over channels)"] = out_.belief[0].abs().mean(0).float().cpu().numpy()
-            frame = {"points": pts, "agents": agents, "gt": fin.gt_boxes, "gt_class": fin.gt_class, "pred": boxes,
-                     "scores": scores, "title": f"{scn.name} frame {scn.stems[t]}  t = {0.1 * t:.1f} s ({setting})"}
-            images.append(draw_frame(frame, cfg.data.eval_range, classes, maps=fmaps, map_extent=cfg.data.lidar_range))
+    images = [draw_frame(frame, cfg.data.eval_range, classes, maps=fmaps, map_extent=cfg.data.lidar_range)
+              for frame, fmaps in stream_scenario(model, cfg, base, scn, wild, max_frames, maps)]
     path = write_animation(images, out)
     log.info("wrote %s (%d frames of %s)", path, len(images), scn.name)
     return path
