@@ -21,6 +21,12 @@ cloud), peak_rss_mb, params and stages_ms (medians).
 contiguous NCHW layout instead of channels-last (``compute.channels_last``), for the layout's own
 share of a comparison: ``--preset opv2v --precisions fp32 --variants
 world4v2x,world4v2x_nchw,opencood_attfuse_ref,opencood_attfuse_ref_nchw``.
+
+``--backends torch,onnxruntime,onnxruntime-int8`` also runs each exportable variant from its
+ONNX graphs (``world4v2x export-onnx``; int8: the agent graph's convolutions, calibrated on 8
+synthetic frames of the same kind, for timing): whole scene = every agent's graph one after
+another + the ego graph, ego-side = the ego's own agent graph + the ego graph; stages ``agent``
+(median per agent) and ``ego graph``. Weights are the untrained initialisation (timing only).
 """
 
 from __future__ import annotations
@@ -59,6 +65,8 @@ VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}
 # as released runs in
 NCHW = "_nchw"
 VARIANTS.update({v + NCHW: VARIANTS[v] for v in ("world4v2x", "opencood_attfuse_ref")})
+# the variants the ONNX graphs cover (deploy.check_exportable)
+EXPORTABLE = ("world4v2x", "no_som", "no_tce", "no_cdr", "framewise", "maxfuse", "single", "early")
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
 
 
@@ -98,7 +106,8 @@ def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device, early: b
     return collate([fi]).to(device)
 
 
-def child(preset: str, variant: str, device: str, reps: int, threads: int, precision: str = "fp32") -> dict:
+def child(preset: str, variant: str, device: str, reps: int, threads: int, precision: str = "fp32",
+          backend: str = "torch") -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -122,6 +131,8 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
         return _reference_child(cfg, agents, pillars, dev, reps, threads, precision)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
     frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
+    if backend != "torch":
+        return _onnx_child(cfg, model, frames, agents, pillars, threads, backend)
     model.reset()
     model.timer.enabled = True
     totals, sent = [], []
@@ -168,6 +179,53 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     return out
 
 
+def _onnx_child(cfg, model, frames, agents, pillars, threads, backend) -> dict:
+    """The variant's exported graphs in ONNX Runtime on the same synthetic frames."""
+    import tempfile
+
+    import numpy as np
+
+    import torch
+
+    from world4v2x.deploy import check_exportable
+    from world4v2x.deploy.onnx_export import export_onnx
+    from world4v2x.deploy.quantize import quantize_with
+    from world4v2x.deploy.runtime import OnnxRuntimeModel
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.eval import frame_bytes
+
+    check_exportable(model, cfg)
+    int8 = backend == "onnxruntime-int8"
+    with tempfile.TemporaryDirectory() as tmp:
+        ck = save_checkpoint(Path(tmp) / "m.pt", model=model.float().to(memory_format=torch.contiguous_format), cfg=cfg)
+        export_onnx(ck, Path(tmp) / "onnx")
+        if int8:
+            calib = [synthetic_batch(cfg, agents, pillars, 100 + f, "cpu") for f in range(8)]
+            feeds = [{"pillars": b.pillars[b.pillar_coords[:, 0] == j].numpy(),
+                      "coords": b.pillar_coords[b.pillar_coords[:, 0] == j][:, 1:].numpy(),
+                      "counts": b.pillar_counts[b.pillar_coords[:, 0] == j].numpy(),
+                      "send_threshold": np.array([-1.0], np.float32)} for b in calib for j in range(int(b.record_len[0]))]
+            quantize_with(Path(tmp) / "onnx", feeds, {"data": "synthetic benchmark frames", "frames": 8})
+        runner = OnnxRuntimeModel(model, cfg, Path(tmp) / "onnx", int8=int8, threads=threads)
+        runner.reset()
+        totals, egos, per_agent, ego_graph, sent = [], [], [], [], []
+        for i, b in enumerate(frames):
+            out = runner.step(b)
+            sent.append(frame_bytes(out.messages[0]))
+            agent_ms, ego_ms = runner.timings["agent_ms"], runner.timings["ego_ms"]
+            if i > 0:
+                totals.append(sum(agent_ms) + ego_ms)
+                egos.append(agent_ms[0] + ego_ms)
+                per_agent += agent_ms
+                ego_graph.append(ego_ms)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"total_ms": statistics.median(totals), "ego_side_ms": statistics.median(egos), "precision": backend,
+            "peak_rss_mb": rss, "params": sum(p.numel() for p in model.parameters()), "bytes_sent": statistics.median(sent),
+            "stages_ms": {"agent": statistics.median(per_agent), "ego graph": statistics.median(ego_graph)},
+            "frames": len(totals), "agents": agents, "pillars_per_agent": pillars, "grid": list(cfg.grid_size[:2]),
+            "bev": list(cfg.bev_shape), "device": "cpu", "threads": threads, "backend": backend}
+
+
 def _reference_child(cfg, agents, pillars, dev, reps, threads, precision) -> dict:
     """Times OpenCOOD's AttFuse graph (opencood_ref.py) on the same synthetic frames, fp32 or bf16."""
     import torch
@@ -210,11 +268,13 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     ap.add_argument("--variants", default=None, help="comma-separated (default: every variant the preset has)")
     ap.add_argument("--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16, auto")
+    ap.add_argument("--backends", default="torch", help="comma-separated: torch, onnxruntime, onnxruntime-int8 "
+                                                         "(ONNX Runtime runs fp32 / int8 itself: --precisions applies to torch)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     reps = a.reps or (3 if a.preset == "opv2v" else 10)
     if a.child:
-        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions)))
+        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions, a.backends)))
         return 0
     res = {}
     names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items()
@@ -224,16 +284,20 @@ def main() -> int:
         print(f"unknown variant(s) for preset {a.preset}: {', '.join(unknown)}; known: "
               f"{', '.join(v for v, d in VARIANTS.items() if not isinstance(d, dict) or a.preset in d)}", file=sys.stderr)
         return 2
-    for v in names:
-        for prec in a.precisions.split(","):
-            r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
-                                "--threads", str(a.threads), "--precisions", prec, "--child", v], capture_output=True,
-                               text=True, env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
-            if r.returncode != 0:
-                print(r.stderr, file=sys.stderr)
-                return 1
-            res[f"{v} ({prec})"] = json.loads(r.stdout.strip().splitlines()[-1])
-    stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=["encoder", "som", "communication", "fusion", "tce", "cdr", "head"].index)
+    runs = [(v, "torch", p) for v in names for p in a.precisions.split(",") if "torch" in a.backends.split(",")]
+    runs += [(v, b, b.replace("onnxruntime", "ort").replace("-", " ")) for v in names for b in a.backends.split(",")
+             if b != "torch" and v in EXPORTABLE]
+    for v, backend, label in runs:
+        prec = label if backend == "torch" else "fp32"
+        r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
+                            "--threads", str(a.threads), "--precisions", prec, "--backends", backend, "--child", v],
+                           capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
+        if r.returncode != 0:
+            print(r.stderr, file=sys.stderr)
+            return 1
+        res[f"{v} ({label})"] = json.loads(r.stdout.strip().splitlines()[-1])
+    order = ["encoder", "som", "communication", "fusion", "tce", "cdr", "head", "agent", "ego graph"]
+    stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=order.index)
     print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
     print("| variant | whole scene ms | ego-side ms | peak RSS MB | params | MB sent | " + " | ".join(stages) + " |")
     print("|---" * (6 + len(stages)) + "|")

@@ -70,10 +70,20 @@ def check_arrays(points, poses, is_rsu=None):
 
 
 class StreamingDetector:
-    """Loads a checkpoint; one call per frame; the world memory is carried between calls."""
+    """Loads a checkpoint; one call per frame; the world memory is carried between calls.
 
-    def __init__(self, checkpoint, device=None, overrides: list[str] | None = None):
-        self.model, self.cfg, _ = load_trained(checkpoint, overrides, device=device)
+    ``backend="onnxruntime"`` runs the exported agent and ego graphs instead of PyTorch
+    (``onnx_dir``, else ``<checkpoint stem>.onnx/`` beside the file, else exported now; ``int8``:
+    the quantised agent graph): the same calls, the same boxes within rounding."""
+
+    def __init__(self, checkpoint, device=None, overrides: list[str] | None = None, backend: str = "torch",
+                 onnx_dir=None, int8: bool = False):
+        self.model, self.cfg, ck = load_trained(checkpoint, overrides, device=device if backend == "torch" else "cpu")
+        self.backend = backend
+        if backend != "torch" or int8 or onnx_dir is not None:
+            from .deploy.runtime import load_backend
+
+            self.model = load_backend(backend, ck["path"], self.model, self.cfg, overrides, onnx_dir, int8)
         self.device = next(self.model.parameters()).device
         self._last_pose = None
         self._frame = 0

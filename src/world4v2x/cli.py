@@ -117,7 +117,36 @@ def _cmd_eval(a) -> int:
     settings = ["sync", "async"] if a.setting == "both" else [a.setting]
     overrides = list(a.overrides) + ([f"data.gt={a.gt}"] if a.gt else [])
     evaluate_checkpoint(a.checkpoint, a.data, a.split, settings, overrides, out_dir=a.out, save_vis=a.save_vis,
-                        progress=not a.quiet, max_frames=a.max_frames, force=a.force, save_predictions=a.save_predictions)
+                        progress=not a.quiet, max_frames=a.max_frames, force=a.force, save_predictions=a.save_predictions,
+                        backend=a.backend, onnx_dir=a.onnx, int8=a.int8)
+    return 0
+
+
+def _cmd_export_onnx(a) -> int:
+    from .deploy.onnx_export import default_dir, export_onnx
+    from .engine.checkpoint import load_checkpoint
+
+    path = load_checkpoint(a.checkpoint)["path"]
+    out = Path(a.out) if a.out else default_dir(path)
+    held = [n for n in ("manifest.json", "agent.onnx", "ego.onnx", "agent.int8.onnx") if (out / n).exists()]
+    if held and not a.force:
+        print(f"error: {out}: already holds exported graphs ({', '.join(held)}); pass --force to replace them, "
+              f"or choose another --out", file=sys.stderr)
+        return 2
+    if a.int8 and not a.data:
+        print("error: --int8 calibrates on training frames: give the dataset with --data", file=sys.stderr)
+        return 2
+    man = export_onnx(path, out, a.overrides)
+    files = ["agent.onnx", "ego.onnx"]
+    if a.int8:
+        from .deploy.quantize import quantize_agent
+        from .engine.inference import trained_config
+
+        cfg = trained_config(load_checkpoint(path), a.overrides, a.data)
+        quantize_agent(out, cfg, a.data, a.calib_frames)
+        files.append("agent.int8.onnx")
+    print(f"exported {path} -> {out} ({', '.join(files)}; opset {man['opset']}, memory: "
+          f"{', '.join(man['memory']) or 'none'})")
     return 0
 
 
@@ -377,8 +406,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="visible: the field's protocol (default); all: every vehicle in range incl. CAVs, with "
                         "recall by visibility (simulated data only)")
     s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
+    s.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
+                   help="onnxruntime: the exported graphs (--onnx, else <checkpoint>.onnx/ beside it, else exported now)")
+    s.add_argument("--onnx", default=None, help="folder of graphs from export-onnx (with --backend onnxruntime)")
+    s.add_argument("--int8", action="store_true", help="the int8 agent graph (export-onnx --int8; --backend onnxruntime)")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (e.g. wild.pose_noise_xy=0.4)")
     s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("export-onnx", help="the agent graph (points -> message) and the ego graph (messages, poses, "
+                                          "memory -> boxes, memory) as ONNX, with a manifest")
+    s.add_argument("checkpoint", help="run folder (best.pt, else latest.pt) or checkpoint file")
+    s.add_argument("--out", default=None, help="output folder (default: <checkpoint stem>.onnx/ beside the file)")
+    s.add_argument("--int8", action="store_true", help="also agent.int8.onnx: static int8 of the encoder's convolutions")
+    s.add_argument("--data", default=None, help="dataset root whose train split calibrates --int8")
+    s.add_argument("--calib-frames", type=COUNT, default=32, help="training frames (all their agents) that calibrate --int8")
+    s.add_argument("--force", action="store_true", help="replace the graphs an --out folder already holds")
+    s.add_argument("overrides", nargs="*", help="eval-safe key=value overrides baked in (e.g. model.head.top_k=50)")
+    s.set_defaults(fn=_cmd_export_onnx)
 
     s = sub.add_parser("sweep", help="AP against delay, message loss or pose noise for one or more checkpoints")
     s.add_argument("checkpoints", nargs="+", help="checkpoint files or run folders")
@@ -480,7 +524,7 @@ def main(argv=None) -> int:
     args, extra = parser.parse_known_args(argv)
     # key=value overrides may stand anywhere, also after --options
     if extra:
-        if args.cmd in ("train", "eval", "animate") and all("=" in x and not x.startswith("-") for x in extra):
+        if args.cmd in ("train", "eval", "animate", "export-onnx") and all("=" in x and not x.startswith("-") for x in extra):
             target = "config_or_overrides" if args.cmd == "train" else "overrides"
             setattr(args, target, list(getattr(args, target)) + extra)
         else:

@@ -68,8 +68,11 @@ class CoopBatch:
         return torch.cat([v[b, :n] for b, n in enumerate(self.record_len.tolist())])
 
 
-def split_by_agent(x: torch.Tensor, record_len: torch.Tensor) -> list[torch.Tensor]:
-    """(sum N_b, ...) stacked per-agent tensor -> list of B tensors (N_b, ...)."""
+def split_by_agent(x: torch.Tensor, record_len: torch.Tensor | None) -> list[torch.Tensor]:
+    """(sum N_b, ...) stacked per-agent tensor -> list of B tensors (N_b, ...). ``record_len``
+    None: every row belongs to one sample (a graph with a dynamic number of agents)."""
+    if record_len is None:
+        return [x]
     return list(torch.split(x, [int(n) for n in record_len.tolist()], dim=0))
 
 

@@ -202,12 +202,15 @@ def wild_for(cfg: Config, setting: str) -> WildConfig:
     return dataclasses.replace(cfg.wild, setting=setting)
 
 
-def describe_model(model, cfg: Config, source: str) -> dict:
+def describe_model(model, cfg: Config, source: str, backend: str = "torch") -> dict:
+    """The results file's ``model`` section: the row, its stages, parameters, where it came
+    from and what ran it (``torch``, ``onnxruntime`` or ``onnxruntime-int8``)."""
     net = model.module if hasattr(model, "module") else model
     return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion,
             "comm": cfg.model.comm.method,
             "som": cfg.model.som.enabled, "tce": cfg.model.tce.enabled, "cdr": cfg.model.cdr.enabled,
-            "cdr_steps": cfg.model.cdr.steps, "bev_cell_m": [float(c) for c in cfg.bev_cell], "params": int(sum(p.numel() for p in net.parameters())), "source": str(source)}
+            "cdr_steps": cfg.model.cdr.steps, "bev_cell_m": [float(c) for c in cfg.bev_cell], "params": int(sum(p.numel() for p in net.parameters())), "source": str(source),
+            "backend": backend}
 
 
 class ResultsExistError(ValueError):
@@ -241,12 +244,14 @@ def write_json(obj, path) -> None:
 
 def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), overrides=None, out_dir=None,
                         save_vis=False, progress=True, max_frames=0, force: bool = False,
-                        save_predictions: bool = False) -> dict:
+                        save_predictions: bool = False, backend: str = "torch", onnx_dir=None, int8: bool = False) -> dict:
     """``world4v2x eval``: streams ``split`` for each setting, writes ``results.json``,
     ``results.md`` and OpenCOOD's ``eval.yaml`` / ``eval_global_sort.yaml`` (the first setting;
     the second as ``eval_<setting>.yaml`` / ``eval_<setting>_global_sort.yaml``); with
     ``save_predictions`` every frame's boxes under ``predictions/<setting>/``. An ``out_dir``
-    that already holds results is refused unless ``force``."""
+    that already holds results is refused unless ``force``. ``backend`` "onnxruntime" streams the
+    exported graphs (``onnx_dir``, else beside the checkpoint, else exported on the fly; ``int8``:
+    the quantised agent graph) instead of the PyTorch model."""
     from ..config import config_to_dict
     from ..data.dataset import index_split
     from ..eval import ap_table, method_table, opencood_eval, visibility_table
@@ -255,6 +260,13 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
     from .report import VisCollector, extras_line
 
     model, cfg, ck = load_trained(path, overrides, data)
+    if backend != "torch" and save_vis:
+        raise ValueError("--save-vis draws the PyTorch model's maps; it runs with --backend torch only")
+    runner = model
+    if backend != "torch" or int8 or onnx_dir is not None:
+        from ..deploy.runtime import load_backend
+
+        runner = load_backend(backend, ck["path"], model, cfg, overrides, onnx_dir, int8)
     out = Path(out_dir) if out_dir else Path("runs") / f"eval_{cfg.name}_{split}"
     yamls = [n for i, s in enumerate(settings) for n in _opencood_names(i, s)]
     refuse_existing(out, ["results.json", "results.md", *yamls, "predictions"], force, "this evaluation")
@@ -263,8 +275,8 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
     for i, setting in enumerate(settings):
         wild = wild_for(cfg, setting)
         vis = VisCollector(cfg) if save_vis else None
-        run = run_stream(model, cfg, split, wild, max_frames=max_frames, progress=progress, keep_outputs=vis)
-        desc = describe_model(model, cfg, ck["path"])
+        run = run_stream(runner, cfg, split, wild, max_frames=max_frames, progress=progress, keep_outputs=vis)
+        desc = describe_model(model, cfg, ck["path"], backend + ("-int8" if int8 else ""))
         all_res[setting] = results_dict(run, cfg, wild, split, desc)
         oc = opencood_eval(run["frames"])
         for name, order in zip(_opencood_names(i, setting), ("local", "global")):

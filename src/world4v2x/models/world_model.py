@@ -209,38 +209,15 @@ class World4V2X(nn.Module):
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
             xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32)
-        # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
-        with self.timer("fusion"):
-            if getattr(self.fusion, "uses_context", False):
-                ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
-                                    batch.agent_rows("speed").to(x.device),
-                                    state.history if state is not None else [],
-                                    state.history_valid if state is not None else None, comm.aux)
-                x_hat = self.fusion(xw, valid, batch.record_len, ctx=ctx).float()
-            else:
-                x_hat = self.fusion(xw, valid, batch.record_len).float()
-            m_hat = self._max_mask(mw, valid, batch.record_len)
-            u_hat = 1.0 - m_hat
-        # 5. TCE: warp H(t-1), F(t-1) by the ego motion; h = Phi(H, X^, F); H(t) = ConvGRU(H, h)
-        with self.timer("tce"):
-            if self.tce is not None:
-                belief, hidden = self.tce(state.hidden, x_hat, state.recon)
-                belief, hidden = belief.float(), [hl.float() for hl in hidden]
-            else:
-                belief, hidden = None, []  # no memory: nothing to carry or warp
-        # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
-        denoise_loss = None
-        with self.timer("cdr"):
-            cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
-            if self.denoiser is not None:
-                f, denoise_loss = self.refine(x_hat, cond, m_hat, u_hat, batch.seeds, fp32)
-            elif self.belief_to_head is not None:
-                f = x_hat + self.belief_to_head(belief).float()
-            else:
-                f = x_hat
-        # 7. CenterPoint head on F(t)
-        with self.timer("head"):
-            maps = {k: v.float() for k, v in self.head(f).items()}
+        ctx = None
+        if getattr(self.fusion, "uses_context", False):
+            ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
+                                batch.agent_rows("speed").to(x.device),
+                                state.history if state is not None else [],
+                                state.history_valid if state is not None else None, comm.aux)
+        x_hat, m_hat, belief, hidden, f, maps, denoise_loss = self.aggregate_and_refine(
+            xw, mw, valid, batch.record_len, state.hidden if self.tce is not None else None,
+            state.recon if self.tce is not None else None, batch.seeds, fp32, ctx)
         new_state = None
         if self.stateful:
             hist, hvalid = state.history, state.history_valid
@@ -250,6 +227,41 @@ class World4V2X(nn.Module):
             new_state = WorldState(hidden, f if self.tce is not None else None, state.keys, hist, hvalid,
                                    comm.memory if comm.memory is not None else state.memory)
         return ModelOutput(maps, x_hat, m_hat, belief, f, self._messages(batch, comm.messages), new_state, denoise_loss)
+
+    def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None):
+        """Steps 4-7 on the maps in the ego frame: aggregation (X^, M^, U^), TCE on the warped
+        memory (``hidden``, ``recon``; None without TCE), CDR and the head. ``record_len`` None:
+        all rows are one sample's agents (the exported ego graph). Returns (x_hat, m_hat, belief,
+        new hidden, F(t), head maps, denoising loss or None)."""
+        # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
+        with self.timer("fusion"):
+            if ctx is not None:
+                x_hat = self.fusion(xw, valid, record_len, ctx=ctx).float()
+            else:
+                x_hat = self.fusion(xw, valid, record_len).float()
+            m_hat = self._max_mask(mw, valid, record_len)
+            u_hat = 1.0 - m_hat
+        # 5. TCE: h = Phi(H, X^, F); H(t) = ConvGRU(H, h) (H(t-1), F(t-1) already ego-motion-warped)
+        with self.timer("tce"):
+            if self.tce is not None:
+                belief, hidden = self.tce(hidden, x_hat, recon)
+                belief, hidden = belief.float(), [hl.float() for hl in hidden]
+            else:
+                belief, hidden = None, []  # no memory: nothing to carry or warp
+        # 6. CDR: DDIM reverse chain from F_s, eq. 7 mixing by M^ and U^; F(t) = F_0
+        denoise_loss = None
+        with self.timer("cdr"):
+            cond = belief if belief is not None else x_hat.new_zeros((x_hat.shape[0], self.cond_channels, *x_hat.shape[-2:]))
+            if self.denoiser is not None:
+                f, denoise_loss = self.refine(x_hat, cond, m_hat, u_hat, seeds, fp32)
+            elif self.belief_to_head is not None:
+                f = x_hat + self.belief_to_head(belief).float()
+            else:
+                f = x_hat
+        # 7. CenterPoint head on F(t)
+        with self.timer("head"):
+            maps = {k: v.float() for k, v in self.head(f).items()}
+        return x_hat, m_hat, belief, hidden, f, maps, denoise_loss
 
     # ------------------------------------------------------------------------------------------
     @staticmethod

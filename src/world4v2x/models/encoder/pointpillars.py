@@ -42,18 +42,9 @@ class PillarVFE(nn.Module):
     chunk = 8192
 
     def _pillars(self, points, counts, coords):
-        p, t, _ = points.shape
-        valid = torch.arange(t, device=points.device)[None, :] < counts[:, None]  # (P, T)
+        p = points.shape[0]
+        valid, mean, centre = self._pillar_terms(points, counts, coords)
         pillar, slot = valid.nonzero(as_tuple=True)  # real points, pillar-major order
-        mean = points[..., :3].masked_fill(~valid[..., None], 0).sum(1) / counts.clamp(min=1).to(points.dtype)[:, None]
-        centre = torch.stack(
-            [
-                (coords[:, 2].to(points.dtype) + 0.5) * self.voxel[0] + self.origin[0],
-                (coords[:, 1].to(points.dtype) + 0.5) * self.voxel[1] + self.origin[1],
-                torch.full_like(coords[:, 0], 0).to(points.dtype) + self.origin[2] + 0.5 * self.voxel[2],
-            ],
-            dim=1,
-        )
         if not self.training:
             return self._pillars_folded(points, pillar, slot, mean, centre, p)
         pts = points[pillar, slot]  # (N, 4)
@@ -64,6 +55,21 @@ class PillarVFE(nn.Module):
         # ReLU is the zero start itself; an empty pillar (count 0) stays 0, as with zero padding
         out = x.new_zeros((p, x.shape[1]))
         return out.scatter_reduce(0, pillar[:, None].expand_as(x), x, "amax", include_self=True)
+
+    def _pillar_terms(self, points, counts, coords):
+        """(P, T) real-point mask, (P, 3) point mean and (P, 3) pillar centre of each pillar."""
+        t = points.shape[1]
+        valid = torch.arange(t, device=points.device)[None, :] < counts[:, None]  # (P, T)
+        mean = points[..., :3].masked_fill(~valid[..., None], 0).sum(1) / counts.clamp(min=1).to(points.dtype)[:, None]
+        centre = torch.stack(
+            [
+                (coords[:, 2].to(points.dtype) + 0.5) * self.voxel[0] + self.origin[0],
+                (coords[:, 1].to(points.dtype) + 0.5) * self.voxel[1] + self.origin[1],
+                torch.full_like(coords[:, 0], 0).to(points.dtype) + self.origin[2] + 0.5 * self.voxel[2],
+            ],
+            dim=1,
+        )
+        return valid, mean, centre
 
     def _pillars_folded(self, points, pillar, slot, mean, centre, p):
         """Inference: the same function with BatchNorm's running statistics folded into the linear
@@ -76,6 +82,15 @@ class PillarVFE(nn.Module):
         max(s A [q, i]) + s K + b, then the ReLU: no per-point BatchNorm, ReLU or 10-feature gathers.
         The per-point product runs on q, within half a pillar of 0 (bf16 resolves it under
         autocast); the large per-pillar terms are fp32 and added after the max."""
+        rel, a, shift = self._fold(points, mean, centre)
+        z = torch.nn.functional.linear(rel[pillar, slot], a)  # (N, C): bf16 under autocast
+        top = z.new_full((p, z.shape[1]), float("-inf"))
+        top = top.scatter_reduce(0, pillar[:, None].expand_as(z), z, "amax", include_self=False)
+        return torch.relu(top.float() + shift)  # an empty pillar: relu(-inf) = 0
+
+    def _fold(self, points, mean, centre):
+        """(points relative to their pillar's centre, the folded per-point weight s A (C, 4), the
+        per-pillar shift s K + b (P, C)) of ``_pillars_folded``."""
         rel = points.clone()
         rel[..., :3] -= centre[:, None]
         with torch.autocast(device_type=points.device.type, enabled=False):
@@ -87,10 +102,16 @@ class PillarVFE(nn.Module):
             a[:, :3] += w[:, 4:7] + w[:, 7:10]
             k = centre.float() @ w[:, :3].T - (mean - centre).float() @ w[:, 4:7].T  # (P, C)
             shift = k * s + b
-        z = torch.nn.functional.linear(rel[pillar, slot], a * s[:, None])  # (N, C): bf16 under autocast
-        top = z.new_full((p, z.shape[1]), float("-inf"))
-        top = top.scatter_reduce(0, pillar[:, None].expand_as(z), z, "amax", include_self=False)
-        return torch.relu(top.float() + shift)  # an empty pillar: relu(-inf) = 0
+        return rel, a * s[:, None], shift
+
+    def forward_dense(self, points: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        """Inference on the padded (P, T, 4) layout as it is: the folded function of
+        ``_pillars_folded`` on every slot, the padding masked out of the max. No data-dependent
+        shapes and no scatter (the exported agent graph); the same values up to rounding."""
+        valid, mean, centre = self._pillar_terms(points, counts, coords)
+        rel, a, shift = self._fold(points, mean, centre)
+        z = torch.nn.functional.linear(rel, a).masked_fill(~valid[..., None], float("-inf"))  # (P, T, C)
+        return torch.relu(z.amax(dim=1) + shift)  # an empty pillar: relu(-inf) = 0
 
 
 def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int,
