@@ -351,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "<agent>/<stem>.pcd|yaml exactly as OPV2V/V2XSet do. Presets: tiny (tests, seconds), "
                                    "demo (the main job), opv2v-like (64-ch LiDAR, 2-5 CAVs), v2xset-like (32-ch, RSUs).")
     s.add_argument("--out", required=True, help="dataset root to write")
-    s.add_argument("--preset", default="demo", help="tiny | demo | opv2v-like | v2xset-like")
+    s.add_argument("--preset", default="demo", help="tiny | demo | urban (built for occlusion) | opv2v-like | v2xset-like")
     s.add_argument("--scenarios", type=COUNT, default=None, help="train scenarios (validate/test get a quarter, at least 1)")
     s.add_argument("--frames", type=COUNT, default=None, help="frames per scenario (10 Hz)")
     s.add_argument("--seed", type=NONNEG, default=0, help="world seed: the same seed writes the same dataset")
@@ -402,9 +402,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=NONNEG, default=0, help="evaluate only the first N frames (0: all)")
     s.add_argument("--save-predictions", action="store_true",
                    help="also write every frame's boxes, scores and GT: predictions/<setting>/<scenario>.npz + index.json")
-    s.add_argument("--gt", choices=["visible", "all"], default=None,
+    s.add_argument("--gt", choices=["visible", "all", "recent"], default=None,
                    help="visible: the field's protocol (default); all: every vehicle in range incl. CAVs, with "
-                        "recall by visibility (simulated data only)")
+                        "recall by visibility; recent: visible + seen by a member within data.recent_frames, the "
+                        "unseen ones don't-care (simulated data only)")
     s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
                    help="onnxruntime: the exported graphs (--onnx, else <checkpoint>.onnx/ beside it, else exported now)")

@@ -58,8 +58,11 @@ class DataConfig:
     protocol: Literal["world4v2x", "opencood"] = "world4v2x"
     # ground truth: "visible" (the field's protocol: vehicles some member agent's LiDAR hits now,
     # never the CAVs) or "all" (every vehicle in the evaluation range, CAVs included; needs the
-    # simulator's world_state.json); "all" adds recall by visibility class to the results
-    gt: Literal["visible", "all"] = "visible"
+    # simulator's world_state.json); "all" adds recall by visibility class to the results;
+    # "recent" (ground truth that remembers): visible now + occluded_recent + the CAVs, and the
+    # vehicles no member agent has seen within recent_frames are don't-care (a detection on one is
+    # neither TP nor FP; in training their heatmap footprint is neither positive nor negative)
+    gt: Literal["visible", "all", "recent"] = "visible"
     # "occluded_recent": not hit now but hit by a member agent within this many past frames (1 s)
     recent_frames: int = 10
 

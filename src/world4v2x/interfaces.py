@@ -24,7 +24,8 @@ class CoopBatch:
     agent_mask / delay (frames) / is_rsu / speed (km/h, from the frame yaml's ``ego_speed``)
     (B, L); gt_boxes (B, G, 7) ego frame at t with gt_mask, gt_ids (B, G); scenario_start (B,)
     bool; seeds (B,) per (scenario, frame); agent_ids per sample (ego first); points_sent (B,)
-    raw LiDAR points the non-ego agents transmitted (early fusion only, else 0).
+    raw LiDAR points the non-ego agents transmitted (early fusion only, else 0); dc_boxes (B, K,
+    7) with dc_mask (B, K): the don't-care boxes of ``data.gt: recent`` (None otherwise).
     """
 
     pillars: torch.Tensor
@@ -47,6 +48,8 @@ class CoopBatch:
     speed: torch.Tensor | None = None
     agent_ids: list = field(default_factory=list)
     points_sent: torch.Tensor | None = None
+    dc_boxes: torch.Tensor | None = None
+    dc_mask: torch.Tensor | None = None
 
     def to(self, device) -> "CoopBatch":
         kw = {}

@@ -39,6 +39,7 @@ class FrameInput:
     gt_class: np.ndarray | None = None  # (M,) visibility class per GT box (data.gt = "all")
     speed: np.ndarray | None = None  # (L,) km/h
     points_sent: int = 0  # raw points the non-ego agents sent (early fusion)
+    dc_boxes: np.ndarray | None = None  # (K, 7) don't-care boxes (data.gt = "recent")
 
 
 def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None = None) -> list:
@@ -50,8 +51,13 @@ def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None =
 
 def ground_truth_arrays(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """A sample's ground truth as a FrameInput holds it: boxes (M, 7) float32, ids (M,) int64 and
-    the visibility class (``data.gt: all``) or None."""
+    the visibility class (``data.gt: all`` / ``recent``) or None."""
     return sample.gt_boxes.astype(np.float32), sample.gt_ids.astype(np.int64), sample.gt_class
+
+
+def dont_care_arrays(sample: Sample) -> np.ndarray | None:
+    """A sample's don't-care boxes (K, 7) float32 (``data.gt: recent``) or None."""
+    return None if sample.dc_boxes is None else sample.dc_boxes.astype(np.float32).reshape(-1, 7)
 
 
 def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
@@ -77,6 +83,7 @@ def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None =
         agent_ids=[a.agent_id for a in sample.agents],
         gt_class=cls,
         speed=np.array([a.speed for a in sample.agents], dtype=np.float32),
+        dc_boxes=dont_care_arrays(sample),
     )
 
 
@@ -99,7 +106,7 @@ def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
         delay=np.zeros(1, np.int64), is_rsu=np.array([ego.is_rsu]), gt_boxes=gt,
         gt_ids=ids, scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
         scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=cls,
-        speed=np.array([ego.speed], np.float32), points_sent=sent,
+        speed=np.array([ego.speed], np.float32), points_sent=sent, dc_boxes=dont_care_arrays(sample),
     )
 
 
@@ -124,6 +131,10 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
     gt = np.zeros((b, gmax, 7), np.float32)
     gmask = np.zeros((b, gmax), bool)
     gids = np.full((b, gmax), -1, np.int64)
+    with_dc = any(f.dc_boxes is not None for f in frames)
+    dmax = max([1] + [len(f.dc_boxes) for f in frames if f.dc_boxes is not None])
+    dc = np.zeros((b, dmax, 7), np.float32)
+    dmask = np.zeros((b, dmax), bool)
     for i, f in enumerate(frames):
         n = len(f.pillars)
         pair[i, :n, :n] = pairwise_transforms(f.poses)
@@ -134,6 +145,8 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
             speed[i, :n] = f.speed
         m = len(f.gt_boxes)
         gt[i, :m], gmask[i, :m], gids[i, :m] = f.gt_boxes, True, f.gt_ids
+        if f.dc_boxes is not None:
+            dc[i, :len(f.dc_boxes)], dmask[i, :len(f.dc_boxes)] = f.dc_boxes, True
     t = torch.from_numpy
     return CoopBatch(
         pillars=t(np.concatenate(feats)) if feats else torch.zeros(0, 1, 4),
@@ -156,6 +169,8 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
         speed=t(speed),
         agent_ids=[list(f.agent_ids) for f in frames],
         points_sent=torch.tensor([f.points_sent for f in frames], dtype=torch.long),
+        dc_boxes=t(dc) if with_dc else None,
+        dc_mask=t(dmask) if with_dc else None,
     )
 
 

@@ -384,8 +384,10 @@ class Sample:
     ego_motion: np.ndarray  # (4, 4) T(ego at t-1 -> ego at t); identity at t = 0
     scenario_start: bool
     dropped: list[int] = field(default_factory=list)  # non-ego agents whose message was lost
-    # with data.gt = "all": per GT box its visibility class (index into GT_CLASSES)
+    # with data.gt = "all" / "recent": per GT box its visibility class (index into GT_CLASSES)
     gt_class: np.ndarray | None = None
+    # with data.gt = "recent": (K, 7) the don't-care boxes (vehicles no member agent saw recently)
+    dc_boxes: np.ndarray | None = None
 
     @property
     def seed(self) -> int:
@@ -600,9 +602,13 @@ class CoopDataset:
         if len(gt):
             keep = corners_in_range(boxes_to_corners(gt), d.eval_range)
             gt, ids = gt[keep], ids[keep]
-        gt_class = None
-        if d.gt == "all":
+        gt_class = dc_boxes = None
+        if d.gt in ("all", "recent"):
             gt, ids, gt_class = self._all_gt(scn, t, ego, ego_pose, members)
+        if d.gt == "recent":  # ground truth that remembers: the unseen vehicles become don't-care
+            seen = gt_class != GT_CLASSES.index("unseen")
+            dc_boxes = gt[~seen].reshape(-1, 7)
+            gt, ids, gt_class = gt[seen], ids[seen], gt_class[seen]
 
         agents, dropped = [], []
         for a in members:
@@ -623,7 +629,8 @@ class CoopDataset:
             motion = relative_transform(prev, ego_pose)  # T(ego at t-1 -> ego at t)
         else:
             motion = np.eye(4)
-        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped, gt_class)
+        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped, gt_class,
+                      dc_boxes)
 
     def _all_gt(self, scn: Scenario, t: int, ego: int, ego_pose: np.ndarray, members: list):
         """``data.gt: all``: every vehicle of the world state within the evaluation range (ego

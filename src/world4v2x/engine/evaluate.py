@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..config import Config, WildConfig
-from ..data import CoopDataset, StreamDataset, collate, ground_truth_arrays
+from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
 from .inference import boxes_from_output
 
@@ -55,7 +55,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
             torch.cuda.synchronize(dev)
         lat.append(1000.0 * (time.perf_counter() - t0))
         nbytes.append(frame_bytes(out.messages[0]))
-        frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class),
+        frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
                        "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
                        "agent_ids": [int(a) for a in fin.agent_ids]})
         if keep_outputs is not None:
@@ -63,8 +63,11 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
 
 
-def _gt_record(boxes, ids, cls) -> dict:
-    return {"gt_boxes": boxes.astype(np.float64), "gt_ids": ids, "gt_class": cls}
+def _gt_record(boxes, ids, cls, dc=None) -> dict:
+    rec = {"gt_boxes": boxes.astype(np.float64), "gt_ids": ids, "gt_class": cls}
+    if dc is not None:  # data.gt: recent
+        rec["dc_boxes"] = dc.astype(np.float64)
+    return rec
 
 
 def _root(cfg: Config, root) -> str:
@@ -138,7 +141,9 @@ def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> 
         if (rec["scenario"], rec["frame"]) != (scn.name, t):
             raise ValueError(f"relabel: the run's frame {rec['scenario']}/{rec['frame']} is not the stream's "
                              f"{scn.name}/{t} ({base.root}/{split})")
-        frames.append({**rec, **_gt_record(*ground_truth_arrays(base.sample(scn, t, ego, wild)))})
+        sample = base.sample(scn, t, ego, wild)
+        rec = {k: v for k, v in rec.items() if k != "dc_boxes"}
+        frames.append({**rec, **_gt_record(*ground_truth_arrays(sample), dont_care_arrays(sample))})
     return {**run, "frames": frames}
 
 
@@ -152,7 +157,11 @@ def run_figures(run: dict, gt: str) -> dict:
     with the per-scenario match records, recall by visibility where the GT has classes, temporal
     stability, communication, latency."""
     res = evaluate(run["frames"], per_scenario=True)
-    if gt == "all":
+    if gt == "recent":
+        dets = sum(len(f["pred_scores"]) for f in run["frames"])
+        res["dont_care"] = {"boxes": int(sum(len(f.get("dc_boxes", ())) for f in run["frames"])),
+                            "detections_removed": int(dets - res["num_pred"])}
+    if gt in ("all", "recent"):
         from ..eval import ap_by_distance, recall_by_visibility
 
         res["recall_by_visibility"] = recall_by_visibility(run["frames"])

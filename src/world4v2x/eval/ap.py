@@ -8,6 +8,11 @@ per-frame TP/FP flags are then ordered in two ways, always labelled:
   paper reported);
 * ``global``: all detections of the split sorted by score (the standard).
 
+Don't-care boxes (a frame's optional ``dc_boxes``, ``data.gt: recent``: the vehicles no member
+agent has seen recently), as KITTI's DontCare: a detection whose best BEV IoU over GT and
+don't-care boxes is with a don't-care box, at least ``DONT_CARE_IOU``, is removed before the
+matching, so it is neither TP nor FP at any threshold; don't-care boxes are never GT.
+
 VOC all-point AP: recall 0 / precision 0 prepended, recall 1 / precision 0 appended, the
 precision envelope made monotone, then the sum of recall steps times precision.
 """
@@ -19,6 +24,7 @@ import numpy as np
 from ..geometry import bev_iou
 
 DEFAULT_THRESHOLDS = (0.3, 0.5, 0.7)
+DONT_CARE_IOU = 0.3  # a detection "on" a don't-care box: the protocol's lowest AP threshold
 
 
 class EvalInputError(ValueError):
@@ -54,8 +60,22 @@ def check_frames(frames) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
             raise EvalInputError(f"frame {i}: {len(pb)} pred_boxes but {len(ps)} pred_scores")
         if not np.isfinite(ps).all():
             raise EvalInputError(f"frame {i}: 'pred_scores' holds NaN or infinite values")
+        if f.get("dc_boxes") is not None:
+            keep = off_dont_care(pb, gt, _as_boxes(f["dc_boxes"], "dc_boxes", i))
+            pb, ps = pb[keep], ps[keep]
         out.append((pb, ps, gt))
     return out
+
+
+def off_dont_care(pred: np.ndarray, gt: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """(N,) bool: the detections that stay, i.e. all but those whose best overlap (BEV IoU >=
+    ``DONT_CARE_IOU``) is a don't-care box rather than a GT box."""
+    keep = np.ones(len(pred), bool)
+    if len(pred) == 0 or len(dc) == 0:
+        return keep
+    on_dc = bev_iou(pred, dc).max(axis=1)
+    on_gt = bev_iou(pred, gt).max(axis=1) if len(gt) else np.zeros(len(pred))
+    return ~((on_dc >= DONT_CARE_IOU) & (on_dc > on_gt))
 
 
 def match_frame(pred: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds, return_gt: bool = False):

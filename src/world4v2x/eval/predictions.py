@@ -14,7 +14,8 @@ Per scenario, frames in stream order; ragged per-frame lists are stored flat wit
 ``scores``          (N,) float32 (``det_offsets``)
 ``gt_boxes``        (M, 7) float32 ground truth in the same frame (``gt_offsets``)
 ``gt_ids``          (M,) CARLA actor ids; ``gt_class`` (M,) visibility class index where the
-                    ground truth has one (``data.gt: all``), else -1
+                    ground truth has one (``data.gt: all`` / ``recent``), else -1
+``dc_boxes``        (K, 7) float32 don't-care boxes (``dc_offsets``; ``data.gt: recent`` only)
 ``bytes``           (F,) what the non-ego agents sent in the frame
 ``latency_ms``      (F,) the model's time for the frame
 ==================  ============================================================================
@@ -62,8 +63,9 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
     for i, f in enumerate(frames):
         by_scn.setdefault(f["scenario"], []).append(i)
     has_class = any(f.get("gt_class") is not None for f in frames)
+    has_dc = any(f.get("dc_boxes") is not None for f in frames)
     index = {"format": FORMAT, "box_layout": BOX_LAYOUT, "setting": setting, "gt_has_class": has_class,
-             "context": context, "scenarios": {}}
+             "gt_has_dont_care": has_dc, "context": context, "scenarios": {}}
     for scn, idx in by_scn.items():
         fr = [frames[i] for i in idx]
         cls = [f["gt_class"] if f.get("gt_class") is not None else np.full(len(f["gt_boxes"]), -1) for f in fr]
@@ -83,6 +85,10 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
             "bytes": np.asarray([run["bytes"][i] for i in idx], np.float64),
             "latency_ms": np.asarray([run["latency_ms"][i] for i in idx], np.float64),
         }
+        if has_dc:
+            dc = [f["dc_boxes"] if f.get("dc_boxes") is not None else np.zeros((0, 7)) for f in fr]
+            arrays["dc_boxes"] = _stack(dc, 7, np.float32)
+            arrays["dc_offsets"] = _offsets([len(d) for d in dc])
         name = f"{scn}.npz"
         tmp = out / (name + ".tmp.npz")
         try:
@@ -118,6 +124,7 @@ def load_predictions(path) -> dict:
     (None where the ground truth has no class), ``bytes`` and ``latency_ms``."""
     folder, doc = _index(path)
     has_class = bool(doc.get("gt_has_class"))
+    has_dc = bool(doc.get("gt_has_dont_care"))
     frames = []
     for scn, entry in doc["scenarios"].items():
         f = folder / str(entry.get("file", ""))
@@ -127,12 +134,12 @@ def load_predictions(path) -> dict:
         except (OSError, ValueError, KeyError, EOFError) as exc:
             raise PredictionsError(f"{f}: cannot read the scenario's predictions ({exc})") from exc
         need = ("frame", "stem", "ego_id", "agent_ids", "agent_offsets", "boxes", "scores", "det_offsets", "gt_boxes",
-                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms")
+                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms") + (("dc_boxes", "dc_offsets") if has_dc else ())
         missing = [k for k in need if k not in a]
         if missing:
             raise PredictionsError(f"{f}: lacks the array(s) {', '.join(missing)}")
         n = len(a["frame"])
-        for k in ("agent_offsets", "det_offsets", "gt_offsets"):
+        for k in ("agent_offsets", "det_offsets", "gt_offsets") + (("dc_offsets",) if has_dc else ()):
             if len(a[k]) != n + 1:
                 raise PredictionsError(f"{f}: '{k}' has {len(a[k])} entries, expected frames + 1 = {n + 1}")
         ao, do, go = a["agent_offsets"], a["det_offsets"], a["gt_offsets"]
@@ -147,4 +154,6 @@ def load_predictions(path) -> dict:
                 "gt_class": a["gt_class"][go[i]:go[i + 1]] if has_class else None,
                 "bytes": float(a["bytes"][i]), "latency_ms": float(a["latency_ms"][i]),
             })
+            if has_dc:
+                frames[-1]["dc_boxes"] = a["dc_boxes"][a["dc_offsets"][i]:a["dc_offsets"][i + 1]].astype(np.float64)
     return {"setting": doc.get("setting"), "context": doc.get("context", {}), "frames": frames}

@@ -1,6 +1,7 @@
 """What a world model is for: recall by visibility class and AP by distance from the ego.
 
-Needs frames evaluated with ``data.gt: all`` (every vehicle in range, CAVs included), each frame
+Needs frames evaluated with ``data.gt: all`` (every vehicle in range, CAVs included) or
+``recent`` (the unseen ones don't-care, so their class has no objects), each frame
 carrying ``gt_class`` (indices into ``GT_CLASSES``). The matcher is the AP matcher itself (greedy
 in score order per frame), so a class's recall is exactly the share of its boxes that the
 detections behind the AP figure match.
@@ -25,7 +26,7 @@ def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
     for f, (pb, ps, gt) in zip(frames, data):
         cls = f.get("gt_class")
         if cls is None:
-            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: no 'gt_class' (evaluate with data.gt=all)")
+            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: no 'gt_class' (evaluate with data.gt=all or recent)")
         cls = np.asarray(cls, dtype=np.int64)
         if len(cls) != len(gt):
             raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: {len(cls)} classes for {len(gt)} GT boxes")
@@ -56,7 +57,10 @@ def ap_by_distance(frames, bins=DISTANCE_BINS, thresholds=(0.5, 0.7)) -> dict:
             gt = np.asarray(f["gt_boxes"], dtype=np.float64).reshape(-1, 7)
             dp, dg = np.hypot(pb[:, 0], pb[:, 1]), np.hypot(gt[:, 0], gt[:, 1])
             kp, kg = (dp >= lo) & (dp < hi), (dg >= lo) & (dg < hi)
-            sub.append({"pred_boxes": pb[kp], "pred_scores": ps[kp], "gt_boxes": gt[kg]})
+            rec = {"pred_boxes": pb[kp], "pred_scores": ps[kp], "gt_boxes": gt[kg]}
+            if f.get("dc_boxes") is not None:  # the don't-care boxes stay whole: a detection near a bin edge keeps them
+                rec["dc_boxes"] = f["dc_boxes"]
+            sub.append(rec)
         name = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"{lo:g}+"
         r = evaluate(sub, thresholds)
         out[name] = {"num_gt": r["num_gt"], "ap": r["ap"]}

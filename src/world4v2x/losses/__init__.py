@@ -5,11 +5,15 @@ from __future__ import annotations
 import torch
 
 
-def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
-    """CenterNet focal loss; ``logits`` and ``target`` (B, 1, H, W); normalised by the positives."""
+def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0,
+                        ignore: torch.Tensor | None = None) -> torch.Tensor:
+    """CenterNet focal loss; ``logits`` and ``target`` (B, 1, H, W); normalised by the positives.
+    ``ignore`` (B, 1, H, W) bool: cells that are no negatives (don't-care footprints)."""
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).to(p.dtype)
     neg = 1 - pos
+    if ignore is not None:
+        neg = neg * (~ignore).to(p.dtype)
     pos_loss = -torch.log(p) * (1 - p) ** alpha * pos
     neg_loss = -torch.log(1 - p) * p**alpha * (1 - target) ** beta * neg
     n = pos.sum().clamp(min=1.0)
@@ -26,7 +30,8 @@ def gather_regression(pred: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def detection_loss(maps: dict, targets: dict, *, heatmap_weight: float, offset_weight: float, z_weight: float,
                    size_weight: float, rot_weight: float, focal_alpha: float = 2.0, focal_beta: float = 4.0) -> dict:
     """Weighted CenterPoint loss. ``targets`` holds tensors from ``build_targets`` stacked over B."""
-    hm = gaussian_focal_loss(maps["heatmap"], targets["heatmap"][:, None], focal_alpha, focal_beta)
+    ignore = targets["ignore"][:, None] if "ignore" in targets else None
+    hm = gaussian_focal_loss(maps["heatmap"], targets["heatmap"][:, None], focal_alpha, focal_beta, ignore)
     mask = targets["mask"].to(maps["heatmap"].dtype)[..., None]
     n = mask.sum().clamp(min=1.0)
     terms = {"heatmap": heatmap_weight * hm}

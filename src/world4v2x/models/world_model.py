@@ -163,7 +163,7 @@ class World4V2X(nn.Module):
     def get_loss(self, out: "ModelOutput", batch: CoopBatch) -> dict:
         """One frame's training loss: the head's detection loss against the batch's GT, plus the
         weighted denoising term where CDR reports one. A dict of terms with ``total``."""
-        loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid)
+        loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid, batch.dc_boxes, batch.dc_mask)
         if out.denoise_loss is not None:
             loss["denoise"] = self.cdr_cfg.denoise_loss_weight * out.denoise_loss
             loss["total"] = loss["total"] + loss["denoise"]

@@ -19,7 +19,7 @@ import yaml
 
 from ..io import write_pcd
 from .lidar import LidarSpec, cast
-from .town import DT, Traffic, make_patches, make_town, spawn_traffic, step_traffic
+from .town import DT, URBAN_VEHICLE_TYPES, VEHICLE_TYPES, Layout, Traffic, make_patches, make_town, spawn_traffic, step_traffic
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,8 @@ class SimPreset:
     parked: tuple = (6, 12)
     patches: tuple = (1, 3)
     warmup_steps: int = 30
+    layout: Layout = field(default_factory=Layout)
+    vehicle_types: tuple = tuple(VEHICLE_TYPES)
 
 
 PRESETS = {
@@ -64,6 +66,22 @@ PRESETS = {
         scenarios={"train": 10, "validate": 3, "test": 8},
         frames=40, cavs=(2, 3), rsus=(0, 1), half_length=110, moving=(22, 32), parked=(6, 10),
         patches=(1, 3), warmup_steps=30,
+    ),
+    # built for occlusion: one lane per direction between continuous blocks at the kerb, every
+    # town with intersections, parked vehicles along both kerbs, buses and trucks in the mix,
+    # the ego and one more CAV, an RSU at an intersection corner in about half the towns, the demo
+    # LiDAR; demo-sized (scenarios, frames)
+    "urban": SimPreset(
+        "urban",
+        LidarSpec(channels=32, fov_up=2, fov_down=-25, max_range=70, azimuth_steps=720),
+        LidarSpec(channels=32, fov_up=0, fov_down=-30, max_range=70, azimuth_steps=720),
+        scenarios={"train": 10, "validate": 3, "test": 8},
+        frames=40, cavs=(2, 2), rsus=(0, 1), half_length=90, moving=(28, 36), parked=(26, 36),
+        patches=(0, 1), warmup_steps=30,
+        layout=Layout(kinds=(("intersection", 0.35), ("grid", 0.65)), lanes=1, setback=2.8, setback_jitter=0.8,
+                      block_width=(8.0, 24.0), block_gap=(1.0, 4.0), block_prob=0.95, height=(8.0, 30.0),
+                      cross_prob=0.95, cross_gap=(1.0, 4.0), parked_gap=1.5, corner_clear=1.0),
+        vehicle_types=tuple(URBAN_VEHICLE_TYPES),
     ),
     "opv2v-like": SimPreset(
         "opv2v-like",
@@ -137,9 +155,10 @@ def _to_sensor(boxes: np.ndarray, sx, sy, syaw) -> np.ndarray:
 def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed: int, frames: int) -> dict:
     """Simulates and writes one scenario; returns counts for the summary."""
     rng = np.random.default_rng([seed, {"train": 0, "validate": 1, "test": 2}[split], k])
-    town = make_town(rng, preset.half_length)
+    town = make_town(rng, preset.half_length, preset.layout)
     tr = spawn_traffic(rng, town, int(rng.integers(*np.add(preset.moving, (0, 1)))),
-                       int(rng.integers(*np.add(preset.parked, (0, 1)))), lanes=2)
+                       int(rng.integers(*np.add(preset.parked, (0, 1)))), lanes=preset.layout.lanes,
+                       types=list(preset.vehicle_types), parked_gap=preset.layout.parked_gap)
     patches = make_patches(rng, town, int(rng.integers(*np.add(preset.patches, (0, 1)))))
     t_sim = 0.0
     for _ in range(preset.warmup_steps):

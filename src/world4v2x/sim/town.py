@@ -24,6 +24,37 @@ VEHICLE_TYPES = [
     ("van", (2.65, 1.05, 1.20), 0.08),
     ("truck", (3.80, 1.30, 1.60), 0.05),
 ]
+# the urban preset's mix: more vans and trucks, and buses (12 m x 2.55 m x 3.2 m), still the one
+# vehicle class of the datasets; tall, long vehicles are what hides the others in a street
+URBAN_VEHICLE_TYPES = [
+    ("car", (2.25, 0.95, 0.75), 0.26),
+    ("sedan", (2.45, 1.06, 0.75), 0.10),
+    ("suv", (2.40, 1.08, 0.90), 0.08),
+    ("van", (2.65, 1.05, 1.20), 0.16),
+    ("truck", (3.80, 1.30, 1.60), 0.18),
+    ("bus", (6.00, 1.27, 1.60), 0.22),
+]
+TOWN_KINDS = (("straight", 0.15), ("curve", 0.2), ("intersection", 0.4), ("grid", 0.25))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How a town is laid out: the kinds drawn, lanes per direction, and the building blocks
+    (setback from the road edge with its jitter, the gaps between blocks, the share of block
+    slots built). The defaults are the demo / OPV2V-like towns."""
+
+    kinds: tuple = TOWN_KINDS
+    lanes: int = 2
+    setback: float = 6.0
+    setback_jitter: float = 6.0
+    block_width: tuple = (10.0, 30.0)
+    block_gap: tuple = (4.0, 20.0)
+    block_prob: float = 0.75
+    height: tuple = (5.0, 25.0)
+    cross_prob: float = 0.6  # the share of block slots built along the crossing roads
+    cross_gap: tuple = (5.0, 15.0)
+    parked_gap: float | None = None  # metres between parked bumpers; None: 7 m between centres
+    corner_clear: float = 8.0  # metres kept free of main-road blocks beyond a crossing road's edge
 
 
 @dataclass
@@ -70,9 +101,10 @@ class Town:
         return self.curve_amp * np.sin(2 * np.pi * np.asarray(x) / self.curve_period)
 
 
-def make_town(rng: np.random.Generator, half_length: float, lanes: int = 2) -> Town:
+def make_town(rng: np.random.Generator, half_length: float, layout: Layout = Layout()) -> Town:
     """Draws a town: ``straight``, ``curve``, ``intersection`` or ``grid`` (two crossings)."""
-    kind = rng.choice(["straight", "curve", "intersection", "grid"], p=[0.15, 0.2, 0.4, 0.25])
+    lanes = layout.lanes
+    kind = rng.choice([k for k, _ in layout.kinds], p=[p for _, p in layout.kinds])
     amp = float(rng.uniform(6, 14)) if kind == "curve" else 0.0
     period = float(rng.uniform(2.0, 3.0) * half_length)
     if kind == "intersection":
@@ -120,25 +152,27 @@ def make_town(rng: np.random.Generator, half_length: float, lanes: int = 2) -> T
         for sx in (-1, 1):
             for sy in (-1, 1):
                 town.rsu_spots.append((cx + sx * (road_half + 2.0), sy * (road_half + 2.0)))
-    town.buildings = _buildings(rng, town, lanes)
+    town.buildings = _buildings(rng, town, layout)
     return town
 
 
-def _buildings(rng, town: Town, lanes: int) -> np.ndarray:
+def _buildings(rng, town: Town, layout: Layout) -> np.ndarray:
     """Blocks of buildings beside the main road, leaving the intersections free."""
     out = []
-    setback = lanes * LANE_W + 6.0
+    lanes = layout.lanes
+    setback = lanes * LANE_W + layout.setback
     x = -town.half_length
     while x < town.half_length:
-        w = float(rng.uniform(10, 30))
-        gap = float(rng.uniform(4, 20))
+        w = float(rng.uniform(*layout.block_width))
+        gap = float(rng.uniform(*layout.block_gap))
         cxm = x + w / 2
-        if all(abs(cxm - c) > lanes * LANE_W + w / 2 + 8 for c in town.cross_x) and rng.random() < 0.75:
+        if (all(abs(cxm - c) > lanes * LANE_W + w / 2 + layout.corner_clear for c in town.cross_x)
+                and rng.random() < layout.block_prob):
             for side in (-1, 1):
                 if rng.random() < 0.8:
                     depth = float(rng.uniform(8, 20))
-                    h = float(rng.uniform(5, 25))
-                    y0 = town.main_y(cxm) + side * (setback + depth / 2 + rng.uniform(0, 6))
+                    h = float(rng.uniform(*layout.height))
+                    y0 = town.main_y(cxm) + side * (setback + depth / 2 + rng.uniform(0, layout.setback_jitter))
                     slope = np.arctan(np.gradient(town.main_y(np.array([cxm - 1, cxm, cxm + 1])))[1])
                     out.append([cxm, y0, h / 2, w, depth, h, slope])
         x += w + gap
@@ -147,11 +181,11 @@ def _buildings(rng, town: Town, lanes: int) -> np.ndarray:
         while y < town.half_length * 0.6:
             d = float(rng.uniform(10, 25))
             for side in (-1, 1):
-                if rng.random() < 0.6:
-                    h = float(rng.uniform(5, 20))
+                if rng.random() < layout.cross_prob:
+                    h = float(rng.uniform(layout.height[0], min(20.0, layout.height[1])))
                     for sy in (-1, 1):
-                        out.append([cx + side * (lanes * LANE_W + 6 + 6), sy * (y + d / 2), h / 2, 10, d, h, 0.0])
-            y += d + float(rng.uniform(5, 15))
+                        out.append([cx + side * (lanes * LANE_W + layout.setback + 6), sy * (y + d / 2), h / 2, 10, d, h, 0.0])
+            y += d + float(rng.uniform(*layout.cross_gap))
     return np.asarray(out, dtype=np.float64).reshape(-1, 7)
 
 
@@ -171,9 +205,11 @@ class Traffic:
     parked: np.ndarray  # bool
 
 
-def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int) -> Traffic:
-    """Places moving vehicles along routes (spaced) and parked vehicles at the kerb."""
-    probs = np.array([t[2] for t in VEHICLE_TYPES])
+def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int, types=VEHICLE_TYPES,
+                  parked_gap: float | None = None) -> Traffic:
+    """Places moving vehicles along routes (spaced) and parked vehicles at the kerb (``types``:
+    (name, half extents, frequency) to draw from)."""
+    probs = np.array([t[2] for t in types])
     probs /= probs.sum()
     routes, ss = [], []
     occupied: dict = {}
@@ -188,8 +224,8 @@ def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int) -> 
         routes.append(r)
         ss.append(s)
     n = len(routes)
-    kinds = rng.choice(len(VEHICLE_TYPES), size=n + n_parked, p=probs)
-    half = np.array([VEHICLE_TYPES[k][1] for k in kinds], dtype=np.float64)
+    kinds = rng.choice(len(types), size=n + n_parked, p=probs)
+    half = np.array([types[k][1] for k in kinds], dtype=np.float64)
     half *= rng.uniform(0.95, 1.05, size=(len(kinds), 1))
     px, py, pyaw = [], [], []
     tries = 0
@@ -199,7 +235,12 @@ def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int) -> 
         side = 1 if rng.random() < 0.5 else -1
         if any(abs(x - c) < lanes * LANE_W + 8 for c in town.cross_x):
             continue
-        if any(abs(x - ox) < 7 and np.sign(oy - town.main_y(ox)) == side for ox, oy in zip(px, py)):
+        if parked_gap is None:
+            clear = [7.0] * len(px)
+        else:
+            mine = half[n + len(px), 0]
+            clear = [mine + half[n + j, 0] + parked_gap for j in range(len(px))]
+        if any(abs(x - ox) < c and np.sign(oy - town.main_y(ox)) == side for ox, oy, c in zip(px, py, clear)):
             continue
         px.append(x)
         py.append(float(town.main_y(x)) + side * (lanes * LANE_W + 1.3))

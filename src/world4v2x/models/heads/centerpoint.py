@@ -41,11 +41,14 @@ class CenterPointHead(nn.Module):
         that Where2comm-style communication computes on each agent's own map."""
         return self.heads["heatmap"](self.shared(x))
 
-    def get_loss(self, maps: dict, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid) -> dict:
+    def get_loss(self, maps: dict, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid,
+                 dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None) -> dict:
         """The CenterPoint loss of ``maps`` against padded GT boxes (B, G, 7) with mask (B, G):
         targets assigned on ``grid`` (CornerNet radius, ``min_overlap`` / ``min_radius``), then the
-        weighted focal + L1 terms; a dict of terms with ``total``."""
-        tg = batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius)
+        weighted focal + L1 terms; a dict of terms with ``total``. Don't-care boxes (``dc_boxes``
+        (B, K, 7), ``dc_mask``) take their heatmap footprint out of the negatives."""
+        tg = batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius,
+                           dc_boxes, dc_mask)
         return detection_loss(maps, tg, **self.loss_weights)
 
     def decode(self, maps: dict, grid: BEVGrid) -> list:

@@ -54,6 +54,27 @@ def draw_gaussian(heatmap: np.ndarray, cx: int, cy: int, radius: int) -> np.ndar
     return heatmap
 
 
+def _cell_and_radius(b, grid: BEVGrid, min_overlap: float, min_radius: int):
+    """(fx, fy, ix, iy, radius) of a box's centre cell, or None off the grid / with no extent."""
+    fx = (b[0] - grid.xmin) / grid.cell_x
+    fy = (b[1] - grid.ymin) / grid.cell_y
+    ix, iy = int(math.floor(fx)), int(math.floor(fy))
+    if not (0 <= ix < grid.width and 0 <= iy < grid.height) or b[3] <= 0 or b[4] <= 0:
+        return None
+    r = gaussian_radius(b[4] / grid.cell_y, b[3] / grid.cell_x, min_overlap)
+    return fx, fy, ix, iy, max(min_radius, int(r))
+
+
+def dont_care_map(dc_boxes: np.ndarray, grid: BEVGrid, min_overlap: float = 0.1, min_radius: int = 2) -> np.ndarray:
+    """(K, 7) don't-care boxes -> (H, W) bool: the cells their heatmap Gaussian would cover."""
+    dc = np.zeros((grid.height, grid.width), np.float32)
+    for b in np.asarray(dc_boxes, dtype=np.float64).reshape(-1, 7):
+        c = _cell_and_radius(b, grid, min_overlap, min_radius)
+        if c is not None:
+            draw_gaussian(dc, c[2], c[3], c[4])
+    return dc > 0
+
+
 def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2) -> dict:
     """(M, 7) boxes in the ego frame -> targets on the BEV grid.
 
@@ -69,13 +90,11 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
     for b in np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7):
         if n >= k:
             break
-        fx = (b[0] - grid.xmin) / grid.cell_x
-        fy = (b[1] - grid.ymin) / grid.cell_y
-        ix, iy = int(math.floor(fx)), int(math.floor(fy))
-        if not (0 <= ix < grid.width and 0 <= iy < grid.height) or b[3] <= 0 or b[4] <= 0:
+        c = _cell_and_radius(b, grid, min_overlap, min_radius)
+        if c is None:
             continue
-        r = gaussian_radius(b[4] / grid.cell_y, b[3] / grid.cell_x, min_overlap)
-        draw_gaussian(hm, ix, iy, max(min_radius, int(r)))
+        fx, fy, ix, iy, radius = c
+        draw_gaussian(hm, ix, iy, radius)
         out["index"][n] = iy * grid.width + ix
         out["mask"][n] = True
         out["offset"][n] = (fx - ix, fy - iy)
@@ -86,12 +105,18 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
     return out
 
 
-def batch_targets(gt_boxes, gt_mask, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2) -> dict:
-    """(B, G, 7) padded GT tensors + (B, G) mask -> dict of stacked target tensors (same device)."""
+def batch_targets(gt_boxes, gt_mask, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2,
+                  dc_boxes=None, dc_mask=None) -> dict:
+    """(B, G, 7) padded GT tensors + (B, G) mask -> dict of stacked target tensors (same device);
+    with don't-care boxes (B, K, 7) + mask also ``ignore`` (B, H, W) bool (``dont_care_map``)."""
     import torch
 
     dev = gt_boxes.device
     boxes = gt_boxes.detach().cpu().numpy()
     mask = gt_mask.detach().cpu().numpy()
     per = [build_targets(boxes[b][mask[b]], grid, max_objects, min_overlap, min_radius) for b in range(len(boxes))]
+    if dc_boxes is not None:
+        dcb, dcm = dc_boxes.detach().cpu().numpy(), dc_mask.detach().cpu().numpy()
+        for b, p in enumerate(per):
+            p["ignore"] = dont_care_map(dcb[b][dcm[b]], grid, min_overlap, min_radius)
     return {k: torch.from_numpy(np.stack([p[k] for p in per])).to(dev) for k in per[0]}

@@ -1,0 +1,138 @@
+"""Ground truth that remembers (``data.gt: recent``) and the ``urban`` preset built for occlusion.
+
+GT = visible now + occluded_recent (+ the CAVs); the vehicles no member agent hit within
+``data.recent_frames`` are don't-care: a detection on one is neither TP nor FP, and in training
+their heatmap footprint is neither positive nor negative.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from world4v2x.cli import main
+from world4v2x.config import load_config
+from world4v2x.data import CoopDataset, collate, prepare_frame
+from world4v2x.data.dataset import GT_CLASSES
+from world4v2x.engine.checkpoint import save_checkpoint
+from world4v2x.engine.evaluate import results_from_predictions
+from world4v2x.eval import evaluate
+from world4v2x.models import build_model
+from world4v2x.models.heads import BEVGrid, CenterPointHead
+from world4v2x.models.heads.targets import dont_care_map
+
+
+def _box(x, y, yaw=0.0):
+    return [x, y, 0.0, 4.5, 1.9, 1.5, yaw]
+
+
+def test_a_detection_on_a_dont_care_box_is_neither_tp_nor_fp():
+    gt = np.array([_box(0, 0)])
+    dc = np.array([_box(20, 0)])
+    on_gt, on_dc, stray = _box(0.1, 0), _box(20.2, 0.1), _box(-30, 5)
+    frame = {"pred_boxes": np.array([on_gt, on_dc, stray]), "pred_scores": np.array([0.6, 0.9, 0.5]), "gt_boxes": gt}
+    scored = evaluate([frame])  # the standard protocol: the detection on the unseen car is an FP
+    ignored = evaluate([{**frame, "dc_boxes": dc}])
+    without = evaluate([{"pred_boxes": np.array([on_gt, stray]), "pred_scores": np.array([0.6, 0.5]), "gt_boxes": gt}])
+    assert ignored["num_pred"] == 2 and ignored["num_gt"] == 1
+    assert ignored["ap"] == without["ap"]
+    assert scored["ap"]["0.5"]["global"] < ignored["ap"]["0.5"]["global"] == 1.0
+
+
+def test_dont_care_never_takes_a_detection_that_overlaps_a_gt_box_more():
+    gt = np.array([_box(0, 0)])
+    dc = np.array([_box(2.5, 0)])  # an unseen car right behind the GT one
+    det = _box(0.6, 0)  # overlaps both, the GT box more
+    frame = {"pred_boxes": np.array([det]), "pred_scores": np.array([0.8]), "gt_boxes": gt, "dc_boxes": dc}
+    r = evaluate([frame])
+    assert r["num_pred"] == 1 and r["ap"]["0.5"]["global"] == 1.0
+    far = {"pred_boxes": np.array([_box(23.5, 0)]), "pred_scores": np.array([0.8]), "gt_boxes": gt,
+           "dc_boxes": np.array([_box(20, 0)])}  # IoU with the don't-care box below 0.3: an FP as ever
+    assert evaluate([far])["num_pred"] == 1
+
+
+@pytest.fixture(scope="module")
+def urban(tmp_path_factory):
+    """One test scenario of the urban preset (12 frames, seconds to write)."""
+    from world4v2x.sim import simulate_dataset
+
+    root = tmp_path_factory.mktemp("urban")
+    simulate_dataset(root, "urban", scenarios=4, frames=12, seed=7, progress=False, splits=["test"])
+    return root
+
+
+def _samples(root, gt):
+    cfg = load_config("urban", [f"data.root={root}", f"data.gt={gt}"])
+    ds = CoopDataset(cfg.data, cfg.wild, "test", root=root)
+    return cfg, [ds.sample(scn, t, ego, cfg.wild) for scn, t, ego in ds.stream()]
+
+
+def test_recent_gt_is_all_but_the_unseen_which_become_dont_care(urban):
+    _, every = _samples(urban, "all")
+    _, recent = _samples(urban, "recent")
+    unseen = GT_CLASSES.index("unseen")
+    classes = np.concatenate([s.gt_class for s in every])
+    for a, r in zip(every, recent):
+        keep = a.gt_class != unseen
+        np.testing.assert_array_equal(r.gt_boxes, a.gt_boxes[keep])
+        np.testing.assert_array_equal(r.gt_class, a.gt_class[keep])
+        np.testing.assert_array_equal(r.dc_boxes, a.gt_boxes[~keep])
+    # the preset does what it is for: vehicles out of every agent's sight, recently seen or not
+    assert (classes == GT_CLASSES.index("occluded_recent")).any() and (classes == unseen).any()
+
+
+def test_urban_writes_the_opv2v_format_with_buses_parked_at_the_kerb(urban):
+    scn = next(p for p in (urban / "test").iterdir() if p.is_dir())
+    world = json.loads((scn / "world_state.json").read_text())
+    ext = [e["extent"] for f in world["frames"].values() for e in f.values()]
+    assert max(e[0] for e in ext) > 5.5  # buses (12 m long), the one vehicle class
+    agents = [p for p in scn.iterdir() if p.is_dir()]
+    assert {p.suffix for p in agents[0].iterdir()} == {".pcd", ".yaml"}  # OPV2V's layout, nothing new
+
+
+def test_the_heatmap_loss_leaves_a_dont_care_footprint_alone():
+    grid = BEVGrid(-25.6, -12.8, 0.8, 0.8, 32, 64)
+    head = CenterPointHead(in_channels=8, channels=8)
+    maps = {k: torch.zeros(1, c, 32, 64) for k, c in (("heatmap", 1), ("offset", 2), ("z", 1), ("size", 3), ("rot", 2))}
+    dc = torch.tensor([[_box(10.0, 0.0)]], dtype=torch.float32)
+    ign = dont_care_map(dc[0].numpy(), grid)
+    iy, ix = int((0.0 + 12.8) / 0.8), int((10.0 + 25.6) / 0.8)
+    assert ign[iy, ix] and ign.sum() < ign.size / 10
+    maps["heatmap"][0, 0, iy - 2:iy + 3, ix - 2:ix + 3] = 4.0  # the model believes in the unseen car
+    gt, gmask = torch.tensor([[_box(-10.0, 0.0)]]), torch.ones(1, 1, dtype=torch.bool)
+    plain = head.get_loss(maps, gt, gmask, grid)["heatmap"]
+    spared = head.get_loss(maps, gt, gmask, grid, dc, torch.ones(1, 1, dtype=torch.bool))["heatmap"]
+    assert spared < plain
+    maps["heatmap"][0, 0, iy - 2:iy + 3, ix - 2:ix + 3] = 0.0
+    assert torch.isclose(head.get_loss(maps, gt, gmask, grid, dc, torch.ones(1, 1, dtype=torch.bool))["heatmap"],
+                         head.get_loss(maps, gt, gmask, grid)["heatmap"], rtol=0.05)
+
+
+def test_a_training_batch_carries_the_dont_care_boxes_into_the_loss(urban):
+    cfg, recent = _samples(urban, "recent")
+    cfg = load_config("tiny", [f"data.root={urban}", "data.gt=recent"])
+    frames = [prepare_frame(s, cfg) for s in recent if len(s.dc_boxes)][:2]
+    assert frames, "the scenario must have unseen vehicles"
+    batch = collate(frames)
+    assert batch.dc_boxes is not None and int(batch.dc_mask.sum()) == sum(len(f.dc_boxes) for f in frames)
+    model = build_model(cfg).train()
+    loss = model.get_loss(model(batch), batch)
+    assert torch.isfinite(loss["total"])
+    loss["total"].backward()
+
+
+def test_eval_gt_recent_states_it_and_saved_predictions_keep_the_dont_care(urban, tmp_path, capsys):
+    cfg = load_config("tiny", [f"data.root={urban}"])
+    ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
+    out = tmp_path / "ev"
+    assert main(["-q", "eval", str(ck), "--data", str(urban), "--gt", "recent", "--setting", "sync", "--out", str(out),
+                 "--save-predictions", "data.eval_range=[-50,-25,-3,50,25,1]"]) == 0
+    res = json.loads((out / "results.json").read_text())["sync"]
+    assert res["ground_truth"] == "recent"
+    assert res["dont_care"]["boxes"] > 0
+    assert "occluded_recent" in res["recall_by_visibility"]
+    again = results_from_predictions(out / "predictions" / "sync")
+    assert again["ap"] == res["ap"] and again["num_pred"] == res["num_pred"]
