@@ -27,6 +27,8 @@ ONNX graphs (``world4v2x export-onnx``; int8: the agent graph's convolutions, ca
 synthetic frames of the same kind, for timing): whole scene = every agent's graph one after
 another + the ego graph, ego-side = the ego's own agent graph + the ego graph; stages ``agent``
 (median per agent) and ``ego graph``. Weights are the untrained initialisation (timing only).
+With an ONNX backend every variant of the run, PyTorch's too, starts CDR noise-free
+(``model.cdr.inference_noise=false``, the shipped models' setting; the graphs do not draw noise).
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device, early: b
 
 
 def child(preset: str, variant: str, device: str, reps: int, threads: int, precision: str = "fp32",
-          backend: str = "torch") -> dict:
+          backend: str = "torch", noise_free: bool = False) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -122,6 +124,7 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
 
     var = VARIANTS[variant]
     over = (["compute.channels_last=false"] if variant.endswith(NCHW) else []) + [f"compute.precision={precision}"]
+    over += ["model.cdr.inference_noise=false"] if noise_free else []
     if isinstance(var, dict):
         cfg = load_config(var[preset], over)
     else:
@@ -271,10 +274,11 @@ def main() -> int:
     ap.add_argument("--backends", default="torch", help="comma-separated: torch, onnxruntime, onnxruntime-int8 "
                                                          "(ONNX Runtime runs fp32 / int8 itself: --precisions applies to torch)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--noise-free", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     reps = a.reps or (3 if a.preset == "opv2v" else 10)
     if a.child:
-        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions, a.backends)))
+        print(json.dumps(child(a.preset, a.child, a.device, reps, a.threads, a.precisions, a.backends, a.noise_free)))
         return 0
     res = {}
     names = a.variants.split(",") if a.variants else [v for v, d in VARIANTS.items()
@@ -290,7 +294,8 @@ def main() -> int:
     for v, backend, label in runs:
         prec = label if backend == "torch" else "fp32"
         r = subprocess.run([sys.executable, __file__, "--preset", a.preset, "--device", a.device, "--reps", str(reps),
-                            "--threads", str(a.threads), "--precisions", prec, "--backends", backend, "--child", v],
+                            "--threads", str(a.threads), "--precisions", prec, "--backends", backend, "--child", v]
+                           + (["--noise-free"] if any(b != "torch" for b in a.backends.split(",")) else []),
                            capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS=str(a.threads)))
         if r.returncode != 0:
             print(r.stderr, file=sys.stderr)

@@ -82,18 +82,18 @@ class PillarVFE(nn.Module):
         max(s A [q, i]) + s K + b, then the ReLU: no per-point BatchNorm, ReLU or 10-feature gathers.
         The per-point product runs on q, within half a pillar of 0 (bf16 resolves it under
         autocast); the large per-pillar terms are fp32 and added after the max."""
-        rel, a, shift = self._fold(points, mean, centre)
+        rel = points.clone()
+        rel[..., :3] -= centre[:, None]
+        a, shift = self._fold(mean, centre)
         z = torch.nn.functional.linear(rel[pillar, slot], a)  # (N, C): bf16 under autocast
         top = z.new_full((p, z.shape[1]), float("-inf"))
         top = top.scatter_reduce(0, pillar[:, None].expand_as(z), z, "amax", include_self=False)
         return torch.relu(top.float() + shift)  # an empty pillar: relu(-inf) = 0
 
-    def _fold(self, points, mean, centre):
-        """(points relative to their pillar's centre, the folded per-point weight s A (C, 4), the
-        per-pillar shift s K + b (P, C)) of ``_pillars_folded``."""
-        rel = points.clone()
-        rel[..., :3] -= centre[:, None]
-        with torch.autocast(device_type=points.device.type, enabled=False):
+    def _fold(self, mean, centre):
+        """(the folded per-point weight s A (C, 4), the per-pillar shift s K + b (P, C)) of
+        ``_pillars_folded``."""
+        with torch.autocast(device_type=centre.device.type, enabled=False):
             w = self.linear.weight.float()  # (C, 10)
             bn = self.norm
             s = bn.weight.float() / torch.sqrt(bn.running_var.float() + bn.eps)
@@ -102,16 +102,20 @@ class PillarVFE(nn.Module):
             a[:, :3] += w[:, 4:7] + w[:, 7:10]
             k = centre.float() @ w[:, :3].T - (mean - centre).float() @ w[:, 4:7].T  # (P, C)
             shift = k * s + b
-        return rel, a * s[:, None], shift
+        return a * s[:, None], shift
 
     def forward_dense(self, points: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
         """Inference on the padded (P, T, 4) layout as it is: the folded function of
-        ``_pillars_folded`` on every slot, the padding masked out of the max. No data-dependent
-        shapes and no scatter (the exported agent graph); the same values up to rounding."""
+        ``_pillars_folded`` on every slot, the padding slots filled with the pillar's first point
+        (a repeated point leaves the max as it is), so no mask of the (P, T, C) products is needed.
+        No data-dependent shapes and no scatter (the exported agent graph); the same values up to
+        rounding; an empty pillar (count 0) gives 0 as in ``_pillars_folded``."""
         valid, mean, centre = self._pillar_terms(points, counts, coords)
-        rel, a, shift = self._fold(points, mean, centre)
-        z = torch.nn.functional.linear(rel, a).masked_fill(~valid[..., None], float("-inf"))  # (P, T, C)
-        return torch.relu(z.amax(dim=1) + shift)  # an empty pillar: relu(-inf) = 0
+        a, shift = self._fold(mean, centre)
+        filled = torch.where(valid[..., None], points, points[:, :1])
+        rel = filled - torch.nn.functional.pad(centre, (0, 1))[:, None]  # x, y, z relative to the centre
+        z = torch.nn.functional.linear(rel, a).amax(dim=1)  # (P, C)
+        return torch.relu(z + shift) * (counts > 0).to(z.dtype)[:, None]
 
 
 def scatter_to_bev(feats: torch.Tensor, coords: torch.Tensor, rows: int, nx: int, ny: int,
