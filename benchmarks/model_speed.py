@@ -133,7 +133,7 @@ def child(preset: str, variant: str, device: str, reps: int, threads: int, preci
     if variant.removesuffix(NCHW) == "opencood_attfuse_ref":
         return _reference_child(cfg, agents, pillars, dev, reps, threads, precision)
     model = to_memory_format(build_model(cfg).to(dev), cfg, dev).eval()
-    frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.model.mode == "early") for f in range(reps + 1)]
+    frames = [synthetic_batch(cfg, agents, pillars, f, dev, early=cfg.data.merge_clouds) for f in range(reps + 1)]
     if backend != "torch":
         return _onnx_child(cfg, model, frames, agents, pillars, threads, backend)
     model.reset()

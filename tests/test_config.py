@@ -95,3 +95,32 @@ def test_resolved_config_round_trip(tmp_path):
     c2 = config_from_dict(raw)
     assert config_to_dict(c2) == config_to_dict(c)
     assert load_config(tmp_path / "r.yaml").train.lr == 0.002
+
+
+def test_early_fusion_is_a_data_flag_and_stored_configs_are_upgraded():
+    """The data layer reads its own flag (data.merge_clouds), never the model's mode; a config
+    stored before the flag existed (every shipped checkpoint) gets it from model.mode."""
+    from pathlib import Path
+
+    from world4v2x.config import upgrade_stored
+    from world4v2x.engine.inference import load_trained
+
+    assert load_config("demo_early").data.merge_clouds and not load_config("demo").data.merge_clouds
+    with pytest.raises(ConfigError, match="data.merge_clouds=false with model.mode=early"):
+        load_config("demo", ["model.mode=early"])
+    with pytest.raises(ConfigError, match="data.merge_clouds=true with model.mode=cooperative"):
+        load_config("demo", ["data.merge_clouds=true"])
+    old = config_to_dict(load_config("demo_early"))
+    del old["data"]["merge_clouds"]
+    assert upgrade_stored(old)["data"]["merge_clouds"] is True
+    assert config_from_dict(upgrade_stored(old)).data.merge_clouds
+    plain = config_to_dict(load_config("demo"))
+    del plain["data"]["merge_clouds"]
+    assert upgrade_stored(plain)["data"]["merge_clouds"] is False
+    assert upgrade_stored(config_to_dict(load_config("demo"))) == config_to_dict(load_config("demo"))
+    ship = Path(__file__).resolve().parents[1] / "checkpoints" / "demo" / "early.pt"
+    import torch
+
+    assert "merge_clouds" not in torch.load(ship, map_location="cpu", weights_only=True)["config"]["data"]
+    _, cfg, _ = load_trained(ship, device="cpu")  # stored before the flag: upgraded on load
+    assert cfg.data.merge_clouds and cfg.model.mode == "early"

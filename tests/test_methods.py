@@ -34,9 +34,11 @@ def _flat(d, prefix=""):
 
 def method_cfg(name, root, extra=()):
     """The tiny sizes with the method's stages exactly as its shipped ``demo_<name>`` config sets them."""
-    shipped = config_to_dict(load_config(f"demo_{name}"))["model"]
+    full = config_to_dict(load_config(f"demo_{name}"))
+    shipped = full["model"]
     over = [f"data.root={root}", "model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false",
-            f"model.mode={shipped['mode']}", f"model.fusion={shipped['fusion']}"]
+            f"model.mode={shipped['mode']}", f"model.fusion={shipped['fusion']}",
+            f"data.merge_clouds={str(full['data']['merge_clouds']).lower()}"]
     for key in ("comm", "fusion_args"):
         over += [f"model.{key}.{k}={v}" for k, v in _flat(shipped[key])]
     return load_config("tiny", over + list(extra))

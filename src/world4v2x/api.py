@@ -108,7 +108,7 @@ class StreamingDetector:
         6-vector pose ``[x, y, z, roll, yaw, pitch]`` (deg, CARLA convention); agent 0 is the ego."""
         points, poses, is_rsu = check_arrays(points, poses, is_rsu)
         sent = 0
-        if self.cfg.model.mode == "early":  # early fusion: one merged cloud in the ego frame
+        if self.cfg.data.merge_clouds:  # early fusion: one merged cloud in the ego frame
             union, sent = merge_in_ego_frame(points, poses)
             points, poses, is_rsu = [union], poses[:1], is_rsu[:1]
         pillars = voxelize_agents(points, self.cfg)

@@ -52,6 +52,9 @@ class DataConfig:
     clip_length: int = 4
     clip_stride: int = 2
     use_cache: bool = True
+    # early fusion's data side: every agent's cloud is moved into the ego frame with its transmitted
+    # pose and merged with the ego's, so a sample holds one agent (needs model.mode: early)
+    merge_clouds: bool = False
     # which agents take part and who is the test ego: "world4v2x" (smallest CAV id; the ego and its
     # nearest in range) or "opencood" (OpenCOOD's string order of the folder names, its first
     # max_agents, range on the transmitted pose): the latter reproduces published OPV2V/V2XSet numbers
@@ -311,6 +314,9 @@ class Config:
                     f"{where}: data.voxel_size[{i}]={d.voxel_size[i]} does not divide the "
                     f"lidar_range extent {d.lidar_range[i + 3] - d.lidar_range[i]}"
                 )
+        if d.merge_clouds != (self.model.mode == "early"):
+            raise ConfigError(f"{where}: data.merge_clouds={str(d.merge_clouds).lower()} with model.mode={self.model.mode}: "
+                              "early fusion is data.merge_clouds: true with model.mode: early, every other mode false")
         n = len(e.layer_nums)
         for k in ("layer_strides", "num_filters", "upsample_strides", "num_upsample_filters"):
             if len(getattr(e, k)) != n:
@@ -569,6 +575,20 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     cfg = _instantiate(Config, raw, "", where)
     cfg.validate(where)
     return cfg
+
+
+def upgrade_stored(raw: dict) -> dict:
+    """A config stored by an earlier version (in a checkpoint or a run folder) in today's layout,
+    one step per change of layout; a current config passes unchanged.
+
+    - ``data.merge_clouds`` (the data layer's early-fusion flag) did not exist: it was implied by
+      ``model.mode: early``."""
+    raw = dict(raw)
+    data, model = dict(raw.get("data") or {}), raw.get("model") or {}
+    if "merge_clouds" not in data:
+        data["merge_clouds"] = model.get("mode") == "early"
+    raw["data"] = data
+    return raw
 
 
 def config_from_dict(raw: dict, where: str = "config") -> Config:

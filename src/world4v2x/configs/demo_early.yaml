@@ -3,5 +3,6 @@ base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m prese
 name: early-demo
 data:
   max_pillars: 12000  # the union cloud of up to 4 agents
+  merge_clouds: true  # the data layer merges the clouds; the model sees one agent
 model:
   mode: early

@@ -61,10 +61,10 @@ def dont_care_arrays(sample: Sample) -> np.ndarray | None:
 
 
 def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None = None) -> FrameInput:
-    """Voxelises every agent of a sample in its own frame; with ``model.mode: early`` (early
+    """Voxelises every agent of a sample in its own frame; with ``data.merge_clouds`` (early
     fusion) the non-ego clouds are first moved into the ego frame with the transmitted poses and
     merged with the ego's, and the sample has one agent: the ego with the union cloud."""
-    if cfg.model.mode == "early":
+    if cfg.data.merge_clouds:
         return _early_frame(sample, cfg, rng)
     gt, ids, cls = ground_truth_arrays(sample)
     return FrameInput(

@@ -98,11 +98,11 @@ def animate(source, data, out, split: str = "test", scenario: str | None = None,
 def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Path:
     import dataclasses
 
-    from ..config import config_from_dict
+    from ..config import config_from_dict, upgrade_stored
     from ..eval.predictions import load_predictions
 
     pred = load_predictions(index)
-    cfg = config_from_dict(pred["context"]["config"], where=str(index))
+    cfg = config_from_dict(upgrade_stored(pred["context"]["config"]), where=str(index))
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
     wild = wild_for(cfg, pred["setting"])
     base = CoopDataset(cfg.data, wild, split)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from ..config import Config, config_from_dict, config_to_dict
+from ..config import Config, config_from_dict, config_to_dict, upgrade_stored
 
 
 class CheckpointError(RuntimeError):
@@ -71,7 +71,7 @@ def load_checkpoint(path, map_location="cpu", prefer: str = "best") -> dict:
 
 
 def checkpoint_config(ckpt: dict) -> Config:
-    return config_from_dict(ckpt["config"], where=f"{ckpt.get('path', 'checkpoint')} (stored config)")
+    return config_from_dict(upgrade_stored(ckpt["config"]), where=f"{ckpt.get('path', 'checkpoint')} (stored config)")
 
 
 def load_model_state(model, ckpt: dict) -> None:
