@@ -136,3 +136,30 @@ def test_eval_gt_recent_states_it_and_saved_predictions_keep_the_dont_care(urban
     assert "occluded_recent" in res["recall_by_visibility"]
     again = results_from_predictions(out / "predictions" / "sync")
     assert again["ap"] == res["ap"] and again["num_pred"] == res["num_pred"]
+
+
+def test_compare_bootstraps_recall_by_visibility_class():
+    """A remembers the occluded car of every scenario, B does not: recall of occluded_recent
+    differs by 100 points in every replicate; of the visible cars, which both find, by 0."""
+    from world4v2x.engine.evaluate import run_figures
+    from world4v2x.eval.bootstrap import recall_bootstrap
+
+    vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
+
+    def run(remembers):
+        frames = []
+        for s in range(5):
+            for t in range(3):
+                gt = np.array([_box(0, 0), _box(15, 4)])
+                pred = [_box(0.1, 0)] + ([_box(15.1, 4)] if remembers else [])
+                frames.append({"pred_boxes": np.array(pred), "pred_scores": np.linspace(0.9, 0.8, len(pred)),
+                               "gt_boxes": gt, "gt_ids": np.array([1, 2]), "gt_class": np.array([vis, occ]),
+                               "scenario": f"s{s}", "frame": t})
+        return run_figures({"frames": frames, "latency_ms": [1.0] * len(frames), "bytes": [0.0] * len(frames)}, "all")
+
+    out = recall_bootstrap([(run(True), run(False))], n_boot=200)
+    o = out["occluded_recent"]["recall@0.7"]
+    assert out["occluded_recent"]["objects"] == 15 and o["diff"] == 100.0 and o["low"] == o["high"] == 100.0
+    v = out["visible"]["recall@0.5"]
+    assert v["diff"] == 0.0 and v["excludes_zero"] is False
+    assert "unseen" not in out and out["scenarios"] == 5

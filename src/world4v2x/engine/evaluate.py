@@ -13,6 +13,7 @@ import torch
 from ..config import Config, WildConfig
 from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
+from ..data.dataset import GT_CLASSES
 from .inference import boxes_from_output
 
 log = logging.getLogger(__name__)
@@ -163,8 +164,11 @@ def run_figures(run: dict, gt: str) -> dict:
                             "detections_removed": int(dets - res["num_pred"])}
     if gt in ("all", "recent"):
         from ..eval import ap_by_distance, recall_by_visibility
+        from ..eval.visibility import recall_counts
 
         res["recall_by_visibility"] = recall_by_visibility(run["frames"])
+        res["recall_counts"] = {"classes": list(GT_CLASSES), "thresholds": ["0.5", "0.7"],
+                                "per_scenario": recall_counts(run["frames"])}
         res["ap_by_distance"] = ap_by_distance(run["frames"])
     lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)
     return {

@@ -163,6 +163,42 @@ def _check_pair(res_a: dict, res_b: dict) -> None:
             raise CompareError(f"scenario {n}: {pa[n]['num_gt']} vs {pb[n]['num_gt']} GT boxes: not the same ground truth")
 
 
+def recall_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict | None:
+    """Recall by visibility class of A minus B (``results["recall_counts"]``, ``--gt all`` /
+    ``recent``) with the same scenario resampling as ``pooled_bootstrap``: a replicate's recall of
+    a class is its matched objects over its objects. ``{class: {"recall@0.5": interval, ...}}`` in
+    %, only the classes with objects; None when a result has no recall counts."""
+    if not pairs or any("recall_counts" not in r for pr in pairs for r in pr):
+        return None
+    for res_a, res_b in pairs:
+        _check_pair(res_a, res_b)
+        if set(res_a["recall_counts"]["per_scenario"]) != set(res_b["recall_counts"]["per_scenario"]):
+            raise CompareError("the two results' recall counts cover different scenarios: same split needed")
+    rc = pairs[0][0]["recall_counts"]
+    classes, thr = rc["classes"], rc["thresholds"]
+    names = sorted(rc["per_scenario"])
+
+    def counts(r):
+        per = r["recall_counts"]["per_scenario"]
+        return (np.array([per[n]["objects"] for n in names], dtype=np.float64),  # (S, C)
+                np.array([per[n]["hits"] for n in names], dtype=np.float64))  # (S, T, C)
+
+    recs = [(counts(a), counts(b)) for a, b in pairs]
+    present = recs[0][0][0].sum(axis=0) > 0
+
+    def recall(c, idx):
+        obj, hit = c[0][idx].sum(axis=0), c[1][idx].sum(axis=0)  # (C,), (T, C)
+        return (hit / np.maximum(obj, 1)).ravel()
+
+    iv = _pooled_intervals(recs, recall, _draws(len(names), n_boot, seed), level)
+    out = {}
+    for k, t in enumerate(thr):
+        for c, name in enumerate(classes):
+            if present[c]:
+                out.setdefault(name, {"objects": int(recs[0][0][0][:, c].sum())})[f"recall@{t}"] = iv[k * len(classes) + c]
+    return out | {"scenarios": len(names)}
+
+
 def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
     """Markdown table of one setting's comparison (with the flip-rate row when ``cmp["flip_rate"]``)."""
     lines = [f"**{setting}**: A = {label_a}, B = {label_b}; {cmp['scenarios']} scenarios, {cmp['n_boot']} paired "
@@ -176,4 +212,11 @@ def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
     if f:
         lines.append(f"| flip rate % (lower is steadier) | - | {f['a']:.2f} | {f['b']:.2f} | {f['diff']:+.2f} | "
                      f"[{f['low']:+.2f}, {f['high']:+.2f}] | {'yes' if f['excludes_zero'] else 'no'} |")
+    for name, row in (cmp.get("recall") or {}).items():
+        if name == "scenarios":
+            continue
+        for key, v in row.items():
+            if key != "objects":
+                lines.append(f"| {key} of {name} ({row['objects']} objects), % | - | {v['a']:.2f} | {v['b']:.2f} | "
+                             f"{v['diff']:+.2f} | [{v['low']:+.2f}, {v['high']:+.2f}] | {'yes' if v['excludes_zero'] else 'no'} |")
     return "\n".join(lines)

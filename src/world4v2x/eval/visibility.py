@@ -19,22 +19,10 @@ DISTANCE_BINS = ((0.0, 30.0), (30.0, 50.0), (50.0, float("inf")))
 
 def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
     """{class: {"objects": n, "recall@0.5": r, "recall@0.7": r}} over the split."""
-    data = check_frames(frames)
+    per = recall_counts(frames, thresholds)
     thr = tuple(float(t) for t in thresholds)
-    total = np.zeros(len(GT_CLASSES), np.int64)
-    hit = np.zeros((len(thr), len(GT_CLASSES)), np.int64)
-    for f, (pb, ps, gt) in zip(frames, data):
-        cls = f.get("gt_class")
-        if cls is None:
-            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: no 'gt_class' (evaluate with data.gt=all or recent)")
-        cls = np.asarray(cls, dtype=np.int64)
-        if len(cls) != len(gt):
-            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: {len(cls)} classes for {len(gt)} GT boxes")
-        total += np.bincount(cls, minlength=len(GT_CLASSES))
-        _, _, gt_of = match_frame(pb, ps, gt, thr, return_gt=True)
-        for k in range(len(thr)):
-            matched = gt_of[k][gt_of[k] >= 0]
-            hit[k] += np.bincount(cls[matched], minlength=len(GT_CLASSES))
+    total = np.sum([p["objects"] for p in per.values()], axis=0, dtype=np.int64)
+    hit = np.sum([p["hits"] for p in per.values()], axis=0, dtype=np.int64)
     out = {}
     for c, name in enumerate(GT_CLASSES):
         row = {"objects": int(total[c])}
@@ -42,6 +30,30 @@ def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
             row[f"recall@{t:g}"] = float(hit[k, c] / total[c]) if total[c] else None
         out[name] = row
     return out
+
+
+def recall_counts(frames, thresholds=(0.5, 0.7)) -> dict:
+    """Per scenario ``{"objects": [n per class], "hits": [[matched per class] per threshold]}``
+    (classes in ``GT_CLASSES`` order): what ``recall_by_visibility`` sums, and what ``compare``
+    resamples for the recall intervals."""
+    data = check_frames(frames)
+    thr = tuple(float(t) for t in thresholds)
+    per: dict = {}
+    for f, (pb, ps, gt) in zip(frames, data):
+        cls = f.get("gt_class")
+        if cls is None:
+            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: no 'gt_class' (evaluate with data.gt=all or recent)")
+        cls = np.asarray(cls, dtype=np.int64)
+        if len(cls) != len(gt):
+            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: {len(cls)} classes for {len(gt)} GT boxes")
+        rec = per.setdefault(str(f.get("scenario", "")), {"objects": np.zeros(len(GT_CLASSES), np.int64),
+                                                          "hits": np.zeros((len(thr), len(GT_CLASSES)), np.int64)})
+        rec["objects"] += np.bincount(cls, minlength=len(GT_CLASSES))
+        _, _, gt_of = match_frame(pb, ps, gt, thr, return_gt=True)
+        for k in range(len(thr)):
+            matched = gt_of[k][gt_of[k] >= 0]
+            rec["hits"][k] += np.bincount(cls[matched], minlength=len(GT_CLASSES))
+    return {n: {"objects": r["objects"].tolist(), "hits": r["hits"].tolist()} for n, r in per.items()}
 
 
 def ap_by_distance(frames, bins=DISTANCE_BINS, thresholds=(0.5, 0.7)) -> dict:
