@@ -118,9 +118,14 @@ def test_early_fusion_is_a_data_flag_and_stored_configs_are_upgraded():
     del plain["data"]["merge_clouds"]
     assert upgrade_stored(plain)["data"]["merge_clouds"] is False
     assert upgrade_stored(config_to_dict(load_config("demo"))) == config_to_dict(load_config("demo"))
-    ship = Path(__file__).resolve().parents[1] / "checkpoints" / "demo" / "early.pt"
+    import tempfile
+
     import torch
 
-    assert "merge_clouds" not in torch.load(ship, map_location="cpu", weights_only=True)["config"]["data"]
-    _, cfg, _ = load_trained(ship, device="cpu")  # stored before the flag: upgraded on load
+    ship = torch.load(Path(__file__).resolve().parents[1] / "checkpoints" / "demo" / "early.pt", map_location="cpu",
+                      weights_only=True)
+    ship["config"]["data"].pop("merge_clouds", None)  # the layout before the flag (the shipped file's)
+    with tempfile.TemporaryDirectory() as tmp:
+        torch.save(ship, Path(tmp) / "early_old.pt")
+        _, cfg, _ = load_trained(Path(tmp) / "early_old.pt", device="cpu")  # upgraded on load
     assert cfg.data.merge_clouds and cfg.model.mode == "early"

@@ -1,5 +1,5 @@
 # Early fusion: every agent's raw points moved into the ego frame and merged before the encoder.
-base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
+base: demo_maxfuse.yaml
 name: early-demo
 data:
   max_pillars: 12000  # the union cloud of up to 4 agents
