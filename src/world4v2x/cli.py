@@ -63,13 +63,7 @@ def _cmd_show_frame(a) -> int:
     cfg = load_config(a.config, [f"data.root={a.dir}"])
     wild = wild_for(cfg, a.setting)
     ds = CoopDataset(cfg.data, wild, a.split)
-    names = [s.name for s in ds.scenarios]
-    scn = ds.scenarios[int(a.scenario)] if a.scenario.isdigit() and a.scenario not in names else None
-    if scn is None:
-        if a.scenario not in names:
-            print(f"error: no scenario '{a.scenario}' in {ds.root}/{a.split} (have {', '.join(names)})", file=sys.stderr)
-            return 2
-        scn = ds.scenarios[names.index(a.scenario)]
+    scn = ds.find_scenario(a.scenario)
     if not 0 <= a.frame < len(scn):
         print(f"error: frame {a.frame} outside 0..{len(scn) - 1} of {scn.name}", file=sys.stderr)
         return 2

@@ -516,6 +516,18 @@ class CoopDataset:
         body = (pts[:, 0] >= bx0) & (pts[:, 0] <= bx1) & (pts[:, 1] >= by0) & (pts[:, 1] <= by1)
         return pts[~body]
 
+    def find_scenario(self, name: str | None) -> "Scenario":
+        """A scenario of the split by folder name or by index (``"0"``); the first when None."""
+        names = [s.name for s in self.scenarios]
+        if name is None:
+            return self.scenarios[0]
+        if name in names:
+            return self.scenarios[names.index(name)]
+        if name.isdigit() and int(name) < len(names):
+            return self.scenarios[int(name)]
+        raise DatasetError(f"{self.root}/{self.split}: no scenario '{name}' (have {', '.join(names)}, or an index "
+                           f"0..{len(names) - 1})")
+
     def test_ego(self, scn: Scenario) -> int:
         """The fixed ego at evaluation. ``data.protocol: world4v2x``: the smallest CAV id (never a
         roadside unit). ``opencood``: the first agent of OpenCOOD's string order (which can be an

@@ -20,18 +20,6 @@ from .inference import boxes_from_output, load_trained
 log = logging.getLogger(__name__)
 
 
-def _pick(ds: CoopDataset, scenario: str | None):
-    names = [s.name for s in ds.scenarios]
-    if scenario is None:
-        return ds.scenarios[0]
-    if scenario in names:
-        return ds.scenarios[names.index(scenario)]
-    if scenario.isdigit() and int(scenario) < len(names):
-        return ds.scenarios[int(scenario)]
-    raise DatasetError(f"{ds.root}/{ds.split}: no scenario '{scenario}' (have {', '.join(names)}, or an index "
-                       f"0..{len(names) - 1})")
-
-
 def _points_and_agents(sample, max_points: int = 40000):
     """Every agent's cloud moved into the ego frame with its transmitted pose, and the agents."""
     ego_pose = sample.agents[0].pose
@@ -86,7 +74,7 @@ def animate(source, data, out, split: str = "test", scenario: str | None = None,
     model, cfg, _ = load_trained(source, overrides, data)
     wild = wild_for(cfg, setting)
     base = CoopDataset(cfg.data, wild, split)
-    scn = _pick(base, scenario)
+    scn = base.find_scenario(scenario)
     classes = GT_CLASSES if cfg.data.gt != "visible" else None
     images = [draw_frame(frame, cfg.data.eval_range, classes, maps=fmaps, map_extent=cfg.data.lidar_range)
               for frame, fmaps in stream_scenario(model, cfg, base, scn, wild, max_frames, maps)]
@@ -106,7 +94,7 @@ def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Pa
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data)))
     wild = wild_for(cfg, pred["setting"])
     base = CoopDataset(cfg.data, wild, split)
-    scn = _pick(base, scenario)
+    scn = base.find_scenario(scenario)
     frames = [f for f in pred["frames"] if f["scenario"] == scn.name]
     if not frames:
         raise DatasetError(f"{index}: no predictions of scenario {scn.name}")
