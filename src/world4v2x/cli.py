@@ -145,37 +145,12 @@ def _cmd_export_onnx(a) -> int:
 
 
 def _read_results(path: str):
-    """results.json (or its folder), or saved predictions (``eval --save-predictions``): a
-    predictions folder ``.../predictions`` (both settings) or ``.../predictions/<setting>``;
-    an eval folder without results.json is read from its predictions."""
-    import json
+    """(results, None) or (None, the error line): ``engine.evaluate.read_results``."""
+    from .engine.evaluate import ResultsReadError, read_results
 
-    from .eval.predictions import PredictionsError
-
-    p = Path(path)
     try:
-        pred = p if p.name == "predictions" else (p / "predictions" if p.is_dir() and not (p / "results.json").exists() else None)
-        if p.is_dir() and (p / "index.json").is_file():
-            from .engine.evaluate import results_from_predictions
-
-            r = results_from_predictions(p)
-            return {r["setting"]["setting"]: r}, None
-        if pred is not None and pred.is_dir():
-            from .engine.evaluate import results_from_predictions
-
-            out = {}
-            for sub in sorted(pred.iterdir()):
-                if (sub / "index.json").is_file():
-                    r = results_from_predictions(sub)
-                    out[r["setting"]["setting"]] = r
-            if out:
-                return out, None
-            return None, f"error: {pred}: holds no predictions (predictions/<setting>/index.json)"
-        p = p / "results.json" if p.is_dir() else p
-        return json.loads(p.read_text()), None
-    except (OSError, json.JSONDecodeError) as exc:
-        return None, f"error: {p}: cannot read results ({exc})"
-    except PredictionsError as exc:
+        return read_results(path), None
+    except ResultsReadError as exc:
         return None, f"error: {exc}"
 
 

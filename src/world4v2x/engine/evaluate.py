@@ -210,6 +210,41 @@ def results_from_predictions(path) -> dict:
     return {**run_figures(run, ctx["ground_truth"]), **ctx}
 
 
+class ResultsReadError(ValueError):
+    """Results (a results.json or saved predictions) cannot be read; the message names the path."""
+
+
+def read_results(path) -> dict:
+    """``{setting: results}`` from results.json (or its folder), or from saved predictions (``eval
+    --save-predictions``): a predictions folder ``.../predictions`` (both settings) or
+    ``.../predictions/<setting>``; an eval folder without results.json is read from its predictions."""
+    import json
+
+    from ..eval.predictions import PredictionsError
+
+    p = Path(path)
+    try:
+        if p.is_dir() and (p / "index.json").is_file():
+            r = results_from_predictions(p)
+            return {r["setting"]["setting"]: r}
+        pred = p if p.name == "predictions" else (p / "predictions" if p.is_dir() and not (p / "results.json").exists() else None)
+        if pred is not None and pred.is_dir():
+            out = {}
+            for sub in sorted(pred.iterdir()):
+                if (sub / "index.json").is_file():
+                    r = results_from_predictions(sub)
+                    out[r["setting"]["setting"]] = r
+            if out:
+                return out
+            raise ResultsReadError(f"{pred}: holds no predictions (predictions/<setting>/index.json)")
+        p = p / "results.json" if p.is_dir() else p
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ResultsReadError(f"{p}: cannot read results ({exc})") from None
+    except PredictionsError as exc:
+        raise ResultsReadError(str(exc)) from None
+
+
 def wild_for(cfg: Config, setting: str) -> WildConfig:
     """The config's wild block with the setting switched (sync: no delay, exact poses)."""
     return dataclasses.replace(cfg.wild, setting=setting)
