@@ -134,6 +134,7 @@ def test_eval_gt_recent_states_it_and_saved_predictions_keep_the_dont_care(urban
     assert res["ground_truth"] == "recent"
     assert res["dont_care"]["boxes"] > 0
     assert "occluded_recent" in res["recall_by_visibility"]
+    assert "Ground truth that remembers" in (out / "results.md").read_text()
     again = results_from_predictions(out / "predictions" / "sync")
     assert again["ap"] == res["ap"] and again["num_pred"] == res["num_pred"]
 

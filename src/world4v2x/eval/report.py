@@ -44,8 +44,15 @@ def visibility_table(results: dict) -> str:
     rv, ad = results.get("recall_by_visibility"), results.get("ap_by_distance")
     if not rv:
         return ""
-    out = ["Ground truth: every vehicle in range, CAVs included (`--gt all`). Recall of the detections behind the "
-           "AP figure, by class:", "", "| class | objects | recall@0.5 | recall@0.7 |", "|---|---|---|---|"]
+    if results.get("ground_truth") == "recent":
+        dc = results.get("dont_care") or {}
+        head = (f"Ground truth that remembers (`--gt recent`): visible now, seen by a member agent within the last "
+                f"frames, and the CAVs; {dc.get('boxes', 0)} unseen vehicle-frames are don't-care, "
+                f"{dc.get('detections_removed', 0)} detections on them neither TP nor FP.")
+    else:
+        head = "Ground truth: every vehicle in range, CAVs included (`--gt all`)."
+    out = [f"{head} Recall of the detections behind the AP figure, by class:", "",
+           "| class | objects | recall@0.5 | recall@0.7 |", "|---|---|---|---|"]
     for name, r in rv.items():
         cell = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
         out.append(f"| {name} | {r['objects']} | {cell(r['recall@0.5'])} | {cell(r['recall@0.7'])} |")
