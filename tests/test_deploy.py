@@ -136,6 +136,23 @@ def test_streaming_detector_backends_agree_for_any_number_of_agents(tiny_model, 
                                 f"{agents} agents, step {step}")
 
 
+def test_a_model_without_memory_exports_and_streams(tiny_data, tmp_path):
+    """Model 3 (no TCE): the ego graph has no memory, and no use for the ego motion."""
+    torch.manual_seed(3)
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.tce.enabled=false", "model.cdr.enabled=false"])
+    model = build_model(cfg)
+    _random_stats(model)
+    ck = save_checkpoint(tmp_path / "m3.pt", model=model, cfg=cfg)
+    man = export_onnx(ck, tmp_path / "m3.onnx")
+    assert man["memory"] == [] and {"x", "t"} <= set(man["graphs"]["ego"]["inputs"]) and "motion" not in man["graphs"]["ego"]["inputs"]
+    model, cfg, _ = load_trained(ck, device="cpu")
+    ort = OnnxRuntimeModel(model, cfg, tmp_path / "m3.onnx")
+    ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
+    for i in range(3):
+        batch = collate([ds[i]])
+        _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
+
+
 def test_eval_backend_onnxruntime_gives_the_same_ap(tiny_model, tiny_data, tmp_path, capsys):
     ck, folder = tiny_model
     assert folder == Path(ck).with_name("m.onnx")  # the default place: found without --onnx

@@ -15,6 +15,10 @@ A deployment splits the work where the radio splits it:
   validity-aware aggregation, TCE, CDR, the CenterPoint head and its top-k decoding: ``boxes``
   (K, 7), ``scores`` (K,) before NMS, and the memory out (same names with ``_out``).
 
+An input a model does not use is left out of its graph by the exporter (without TCE the ego motion,
+without TCE and CDR also ``m``); the manifest lists the inputs each graph kept, and the runtime
+feeds only those.
+
 Both graphs call the model's own stages (``aggregate_and_refine`` is the same method the PyTorch
 forward runs), so the composition is written once. The number of agents and of pillars is free.
 """

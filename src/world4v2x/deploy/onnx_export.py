@@ -101,6 +101,8 @@ def export_onnx(checkpoint, out_dir, overrides: list[str] | None = None) -> dict
             ego_out, {"x": {0: "agents"}, "m": {0: "agents"}, "t": {0: "agents"}})
     for name in ("agent.onnx", "ego.onnx"):
         onnx.checker.check_model(str(out / name), full_check=True)
+    # the inputs the graph kept (without a memory the ego motion is unused and dropped)
+    ego_in = [i.name for i in onnx.load(str(out / "ego.onnx"), load_external_data=False).graph.input]
     manifest = {
         "format": FORMAT, "checkpoint": str(ck["path"]), "checkpoint_sha256": file_sha256(ck["path"]),
         "overrides": list(overrides or []), "opset": OPSET, "torch": torch.__version__, "top_k": int(model.top_k),

@@ -83,6 +83,8 @@ class OnnxRuntimeModel:
         self.int8 = int8
         self.agent = session(agent_file, threads)
         self.ego = session(self.onnx_dir / man["graphs"]["ego"]["file"], threads)
+        # without a memory the graph has no use for the ego motion, and the exporter drops it
+        self.ego_inputs = {i.name for i in self.ego.get_inputs()}
         self.memory_names = list(man["memory"])
         self.threshold = float(getattr(cfg.model.comm, "threshold", 0.0))
         self.device = torch.device("cpu")
@@ -137,6 +139,7 @@ class OnnxRuntimeModel:
             memory, motion = self._memory, batch.ego_motion.numpy().astype(np.float32)
         feeds = {"x": x, "m": m, "t": batch.pairwise_t[0, :n, 0].numpy().astype(np.float32), "motion": motion}
         feeds.update(zip(self.memory_names, memory))
+        feeds = {k: v for k, v in feeds.items() if k in self.ego_inputs}
         t0 = time.perf_counter()
         res = self.ego.run(None, feeds)
         # each graph's own time: a deployment runs the agent graphs on the agents, in parallel
