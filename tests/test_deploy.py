@@ -31,6 +31,7 @@ from world4v2x.models import build_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BOX_TOL, SCORE_TOL = 1e-3, 1e-4  # metres / radians and score units: fp32 rounding of two runtimes
+FP32 = ["compute.precision=fp32"]  # ONNX Runtime runs fp32; PyTorch would pick bf16 on an AMX CPU
 
 
 def _random_stats(model: torch.nn.Module) -> None:
@@ -83,7 +84,7 @@ def test_export_writes_two_checked_graphs_and_a_manifest(tiny_model):
 
 def test_onnxruntime_streams_the_tiny_split_like_pytorch(tiny_model, tiny_data):
     ck, folder = tiny_model
-    model, cfg, _ = load_trained(ck, device="cpu")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
     ort = OnnxRuntimeModel(model, cfg, folder)
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
     model.reset()
@@ -104,7 +105,7 @@ def test_the_memory_is_what_carries_the_frames(tiny_model, tiny_data):
     """The ego graph's memory in/out is the world memory: frame 2 with frame 1's memory differs
     from frame 2 with a zero memory, and matches PyTorch only with the carried one."""
     ck, folder = tiny_model
-    model, cfg, _ = load_trained(ck, device="cpu")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
     ort = OnnxRuntimeModel(model, cfg, folder)
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
     b0, b1 = collate([ds[0]]), collate([ds[1]])
@@ -128,8 +129,8 @@ def test_streaming_detector_backends_agree_for_any_number_of_agents(tiny_model, 
     clouds = [np.c_[rng.uniform([-25, -12, -2.5], [25, 12, 0.5], (3000, 3)), rng.random(3000)].astype(np.float32)
               for _ in range(agents)]
     poses = [[0, 0, 0, 0, 0, 0], [4, 2, 0, 0, 15, 0], [-6, -1, 0, 0, -30, 0]][:agents]
-    torch_det = StreamingDetector(ck)
-    ort_det = StreamingDetector(ck, backend="onnxruntime", onnx_dir=folder)
+    torch_det = StreamingDetector(ck, overrides=FP32)
+    ort_det = StreamingDetector(ck, overrides=FP32, backend="onnxruntime", onnx_dir=folder)
     for step in range(2):  # the second frame reads the first one's memory
         moved = [np.asarray(p, float) + [1.5 * step, 0, 0, 0, 0, 0] for p in poses]
         _assert_same_detections(torch_det.detect_arrays(clouds, moved), ort_det.detect_arrays(clouds, moved),
@@ -145,7 +146,7 @@ def test_a_model_without_memory_exports_and_streams(tiny_data, tmp_path):
     ck = save_checkpoint(tmp_path / "m3.pt", model=model, cfg=cfg)
     man = export_onnx(ck, tmp_path / "m3.onnx")
     assert man["memory"] == [] and {"x", "t"} <= set(man["graphs"]["ego"]["inputs"]) and "motion" not in man["graphs"]["ego"]["inputs"]
-    model, cfg, _ = load_trained(ck, device="cpu")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
     ort = OnnxRuntimeModel(model, cfg, tmp_path / "m3.onnx")
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
     for i in range(3):
@@ -160,7 +161,7 @@ def test_eval_backend_onnxruntime_gives_the_same_ap(tiny_model, tiny_data, tmp_p
     for backend in ("torch", "onnxruntime"):
         out = tmp_path / backend
         assert main(["-q", "eval", str(ck), "--data", str(tiny_data), "--setting", "async", "--out", str(out),
-                     "--backend", backend]) == 0
+                     "--backend", backend, *FP32]) == 0
         outs[backend] = json.loads((out / "results.json").read_text())["async"]
     assert outs["onnxruntime"]["model"]["backend"] == "onnxruntime"
     assert outs["torch"]["model"]["backend"] == "torch"
@@ -177,7 +178,7 @@ def test_the_shipped_demo_model_runs_the_same_in_onnxruntime(tmp_path):
     simulate_dataset(tmp_path / "d", "demo", scenarios=1, frames=3, seed=5, progress=False, splits=["test"])
     ck = ROOT / "checkpoints" / "demo" / "world4v2x.pt"
     export_onnx(ck, tmp_path / "onnx")
-    model, cfg, _ = load_trained(ck, [f"data.root={tmp_path / 'd'}"], device="cpu")
+    model, cfg, _ = load_trained(ck, [f"data.root={tmp_path / 'd'}", *FP32], device="cpu")
     ort = OnnxRuntimeModel(model, cfg, tmp_path / "onnx")
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tmp_path / "d"), cfg, cfg.wild)
     model.reset()
@@ -196,7 +197,7 @@ def test_int8_agent_graph_is_calibrated_on_training_frames_and_runs(tiny_model, 
     assert man["graphs"]["agent_int8"]["calibration"]["agent_inputs"] >= 4
     ops = {n.op_type for n in onnx.load(str(out / "agent.int8.onnx")).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
-    model, cfg, _ = load_trained(ck, device="cpu")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
     fp32, int8 = OnnxRuntimeModel(model, cfg, out), OnnxRuntimeModel(model, cfg, out, int8=True)
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
     fin = ds[0]
