@@ -186,14 +186,12 @@ def _onnx_child(cfg, model, frames, agents, pillars, threads, backend) -> dict:
     """The variant's exported graphs in ONNX Runtime on the same synthetic frames."""
     import tempfile
 
-    import numpy as np
-
     import torch
 
     from world4v2x.deploy import check_exportable
     from world4v2x.deploy.onnx_export import export_onnx
     from world4v2x.deploy.quantize import quantize_with
-    from world4v2x.deploy.runtime import OnnxRuntimeModel
+    from world4v2x.deploy.runtime import OnnxRuntimeModel, batch_agent_feeds, send_threshold
     from world4v2x.engine.checkpoint import save_checkpoint
     from world4v2x.eval import frame_bytes
 
@@ -204,10 +202,7 @@ def _onnx_child(cfg, model, frames, agents, pillars, threads, backend) -> dict:
         export_onnx(ck, Path(tmp) / "onnx")
         if int8:
             calib = [synthetic_batch(cfg, agents, pillars, 100 + f, "cpu") for f in range(8)]
-            feeds = [{"pillars": b.pillars[b.pillar_coords[:, 0] == j].numpy(),
-                      "coords": b.pillar_coords[b.pillar_coords[:, 0] == j][:, 1:].numpy(),
-                      "counts": b.pillar_counts[b.pillar_coords[:, 0] == j].numpy(),
-                      "send_threshold": np.array([-1.0], np.float32)} for b in calib for j in range(int(b.record_len[0]))]
+            feeds = [f for b in calib for f in batch_agent_feeds(b, send_threshold(cfg))]
             quantize_with(Path(tmp) / "onnx", feeds, {"data": "synthetic benchmark frames", "frames": 8})
         runner = OnnxRuntimeModel(model, cfg, Path(tmp) / "onnx", int8=int8, threads=threads)
         runner.reset()

@@ -23,19 +23,17 @@ def calibration_inputs(cfg, data_root, frames: int, split: str = "train"):
     """Agent-graph inputs of the first ``frames`` frames of ``split`` (every agent of a frame),
     frames spread evenly over the split's scenarios."""
     from ..data import CoopDataset, StreamDataset
+    from .runtime import agent_feed, send_threshold
 
     base = CoopDataset(cfg.data, cfg.wild, split, root=data_root)
     ds = StreamDataset(base, cfg, cfg.wild)
     if len(ds) == 0:
         raise ValueError(f"{data_root}: split '{split}' has no frames to calibrate on")
     idx = np.unique(np.linspace(0, len(ds) - 1, num=min(frames, len(ds))).round().astype(int))
+    threshold = send_threshold(cfg)
     for i in idx:
-        fin = ds[int(i)]
-        for j, (pts, coords, counts) in enumerate(fin.pillars):
-            yield {"pillars": np.ascontiguousarray(pts, np.float32), "coords": np.ascontiguousarray(coords, np.int64),
-                   "counts": np.ascontiguousarray(counts, np.int64),
-                   "send_threshold": np.array([-1.0 if j == 0 else float(getattr(cfg.model.comm, "threshold", 0.0))],
-                                              np.float32)}
+        for j, (pts, coords, counts) in enumerate(ds[int(i)].pillars):
+            yield agent_feed(pts, coords, counts, threshold, ego=j == 0)
 
 
 def quantize_agent(onnx_dir, cfg, data_root, frames: int = 32) -> Path:

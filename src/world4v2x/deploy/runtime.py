@@ -29,6 +29,29 @@ log = logging.getLogger(__name__)
 BACKENDS = ("torch", "onnxruntime")
 
 
+def send_threshold(cfg) -> float:
+    """The threshold a non-ego agent's dense message uses (``model.comm.threshold``, 0: everything)."""
+    return float(getattr(cfg.model.comm, "threshold", 0.0))
+
+
+def agent_feed(pillars, coords, counts, threshold: float, ego: bool) -> dict:
+    """The agent graph's inputs for one agent: its pillars ((P, T, 4), (P, 2) iy, ix, (P,)) and
+    the threshold of its message (the ego's own map keeps every cell: -1)."""
+    return {"pillars": np.ascontiguousarray(pillars, np.float32), "coords": np.ascontiguousarray(coords, np.int64),
+            "counts": np.ascontiguousarray(counts, np.int64),
+            "send_threshold": np.array([-1.0 if ego else threshold], np.float32)}
+
+
+def batch_agent_feeds(batch, threshold: float) -> list[dict]:
+    """One ``agent_feed`` per agent of a one-sample CoopBatch (its stacked rows), the ego first."""
+    pillars, coords, counts = batch.pillars.cpu().numpy(), batch.pillar_coords.cpu().numpy(), batch.pillar_counts.cpu().numpy()
+    feeds = []
+    for j in range(int(batch.record_len[0])):
+        rows = coords[:, 0] == j
+        feeds.append(agent_feed(pillars[rows], coords[rows, 1:], counts[rows], threshold, ego=j == 0))
+    return feeds
+
+
 def session(path, threads: int | None = None):
     import onnxruntime as ort
 
@@ -86,7 +109,7 @@ class OnnxRuntimeModel:
         # without a memory the graph has no use for the ego motion, and the exporter drops it
         self.ego_inputs = {i.name for i in self.ego.get_inputs()}
         self.memory_names = list(man["memory"])
-        self.threshold = float(getattr(cfg.model.comm, "threshold", 0.0))
+        self.threshold = send_threshold(cfg)
         self.device = torch.device("cpu")
         self._memory = None
         self._key = None
@@ -107,10 +130,7 @@ class OnnxRuntimeModel:
 
     def agent_message(self, pillars: np.ndarray, coords: np.ndarray, counts: np.ndarray, ego: bool):
         """One agent's graph: its pillars ((P, T, 4), (P, 2) iy, ix, (P,)) -> (x, m) as sent."""
-        thr = np.array([-1.0 if ego else self.threshold], np.float32)
-        return self.agent.run(None, {"pillars": np.ascontiguousarray(pillars, np.float32),
-                                     "coords": np.ascontiguousarray(coords, np.int64),
-                                     "counts": np.ascontiguousarray(counts, np.int64), "send_threshold": thr})
+        return self.agent.run(None, agent_feed(pillars, coords, counts, self.threshold, ego))
 
     @torch.no_grad()
     def step(self, batch) -> ModelOutput:
@@ -120,12 +140,10 @@ class OnnxRuntimeModel:
             batch = ego_only(batch)
         batch = batch.to("cpu")
         n = int(batch.record_len[0])
-        pillars, coords, counts = batch.pillars.numpy(), batch.pillar_coords.numpy(), batch.pillar_counts.numpy()
         xs, ms, agent_ms = [], [], []
-        for j in range(n):
-            rows = coords[:, 0] == j
+        for feed in batch_agent_feeds(batch, self.threshold):
             t0 = time.perf_counter()
-            x, m = self.agent_message(pillars[rows], coords[rows, 1:], counts[rows], ego=j == 0)
+            x, m = self.agent.run(None, feed)
             agent_ms.append(1000.0 * (time.perf_counter() - t0))
             xs.append(x)
             ms.append(m)
