@@ -73,6 +73,11 @@ def test_saved_predictions_hold_every_frame_and_recompute_the_same_figures(evalu
         assert again["communication"] == pytest.approx(res[setting]["communication"])
         assert again["stability"]["flip_rate"] == pytest.approx(res[setting]["stability"]["flip_rate"])
         assert again["ground_truth"] == res[setting]["ground_truth"] and again["model"] == res[setting]["model"]
+        # the ghost rate (the simulator's world state): in results.json, and again from the saved world boxes
+        g = res[setting]["ghosts"]
+        assert g["frames"] == res[setting]["frames"] and g["score_threshold"] == 0.05 and g["ghosts"] <= res[setting]["num_pred"]
+        assert again["ghosts"] == g and sorted(g["per_scenario"]) == sorted(res[setting]["per_scenario"])
+        assert index["has_world_state"] and f0["world_boxes"].shape[1] == 7 and f0["ego_pose"].shape == (4, 4)
 
 
 def test_compare_and_table_work_from_saved_predictions(evaluated, capsys):
@@ -81,6 +86,7 @@ def test_compare_and_table_work_from_saved_predictions(evaluated, capsys):
     assert main(["-q", "compare", str(ev / "predictions"), str(ev), "--n-boot", "50"]) == 0
     out = capsys.readouterr().out
     assert "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
+    assert "| ghosts per frame (lower is better) |" in out
     assert main(["-q", "table", f"saved={ev / 'predictions'}", f"json={ev}", "--ref", "json"]) == 0
     assert "| saved | +0.00 [+0.00, +0.00]" in capsys.readouterr().out
 
@@ -123,3 +129,29 @@ def test_animate_a_scenario_from_the_model_and_from_saved_predictions(evaluated,
     assert "c.avi" in err and ".gif or .mp4" in err and err.count("\n") == 1 and not (tmp_path / "c.avi").exists()
     assert main(["-q", "animate", str(ck), "--data", str(tiny_data), "--out", str(gif), "--scenario", "nope"]) == 2
     assert "no scenario 'nope'" in capsys.readouterr().err
+
+
+def test_predictions_saved_without_the_world_state_read_it_from_their_dataset(evaluated, tmp_path):
+    """Predictions written before the ghost rate existed: the world state comes from the dataset
+    their context names while it is there, and there is no ghost rate once it is gone."""
+    import shutil
+
+    from world4v2x.engine.evaluate import results_from_predictions
+
+    _, ev = evaluated
+    res = json.loads((ev / "results.json").read_text())["async"]
+    old = tmp_path / "async"
+    shutil.copytree(ev / "predictions" / "async", old)
+    index = json.loads((old / "index.json").read_text())
+    index.pop("has_world_state")
+    for entry in index["scenarios"].values():
+        with np.load(old / entry["file"]) as z:
+            arrays = {k: z[k] for k in z.files if k not in ("world_boxes", "world_offsets", "ego_pose")}
+        np.savez_compressed(old / entry["file"], **arrays)
+    (old / "index.json").write_text(json.dumps(index))
+    assert "world_boxes" not in load_predictions(old)["frames"][0]
+    again = results_from_predictions(old)["ghosts"]
+    assert again["per_scenario"] == res["ghosts"]["per_scenario"]
+    index["context"]["results"]["dataset"] = str(tmp_path / "gone")
+    (old / "index.json").write_text(json.dumps(index))
+    assert "ghosts" not in results_from_predictions(old)

@@ -155,7 +155,7 @@ def _read_results(path: str):
 
 
 def _cmd_compare(a) -> int:
-    from .eval.bootstrap import compare_table, flip_bootstrap, pooled_bootstrap, recall_bootstrap
+    from .eval.bootstrap import compare_table, flip_bootstrap, ghost_bootstrap, pooled_bootstrap, recall_bootstrap
 
     # A and B may each be a comma-separated list: the same methods' results of several training
     # seeds, paired in order (the statistic is then the seed mean of A - B)
@@ -184,6 +184,7 @@ def _cmd_compare(a) -> int:
         cmp = pooled_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         cmp["flip_rate"] = flip_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         cmp["recall"] = recall_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
+        cmp["ghosts"] = ghost_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         out[setting] = cmp
         label = (lambda x: x if len(lists[0]) == 1 else f"mean of {len(lists[0])} seeds: {x}")  # noqa: E731
         print(compare_table(cmp, setting, label(a.results_a), label(a.results_b)) + "\n")

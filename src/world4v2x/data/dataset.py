@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from ..config import DataConfig, WildConfig
-from ..geometry import boxes_to_corners, corners_in_range, relative_transform, vehicles_to_boxes
+from ..geometry import boxes_to_corners, corners_in_range, pose_to_matrix, relative_transform, vehicles_to_boxes
 from ..io import PCDError, read_pcd
 
 log = logging.getLogger(__name__)
@@ -677,6 +677,23 @@ class CoopDataset:
             else:
                 cls[i] = GT_CLASSES.index("unseen")
         return gt, ids, cls
+
+    def world_vehicles(self, scn: Scenario, t: int, ego: int):
+        """Every vehicle of the world state at frame ``t`` (the ego and CAVs included, no range
+        cut) as ((M, 7) boxes in the ego LiDAR frame, (4, 4) ego LiDAR to world), or None where the
+        scenario has no world state (real OPV2V / V2XSet)."""
+        if scn.name not in self._world:
+            self._world[scn.name] = load_world_state(scn)
+        world = self._world[scn.name]
+        if world is None:
+            return None
+        ego_pose = np.asarray(self._meta(scn, ego, t)["lidar_pose"], dtype=np.float64)
+        entries = {int(v): e for v, e in world["frames"][scn.stems[t]].items()}
+        try:
+            boxes, _ = vehicles_to_boxes(entries, ego_pose)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise DatasetError(f"{scn.path / WORLD_STATE_FILE} frame {scn.stems[t]}: bad vehicle entry: {exc}") from exc
+        return boxes.reshape(-1, 7), pose_to_matrix(ego_pose)
 
     # -- iteration orders ------------------------------------------------------------------------
     def stream(self):

@@ -13,7 +13,8 @@ import torch
 from ..config import Config, WildConfig
 from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
-from ..data.dataset import GT_CLASSES
+from ..eval.ghosts import ghost_rate
+from ..data.dataset import GT_CLASSES, WORLD_STATE_FILE
 from .inference import boxes_from_output
 
 log = logging.getLogger(__name__)
@@ -61,7 +62,24 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
                        "agent_ids": [int(a) for a in fin.agent_ids]})
         if keep_outputs is not None:
             keep_outputs(fin, out, boxes, scores)
+    attach_world(frames, base)
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
+
+
+def attach_world(frames: list, base: CoopDataset) -> bool:
+    """Adds to each frame ``world_boxes`` (every vehicle of the world state, ego frame) and
+    ``ego_pose`` (ego LiDAR to world), what the ghost rate needs, where every scenario of the
+    frames has a world state (simulated data); False (nothing added) elsewhere."""
+    scns = {s.name: s for s in base.scenarios}
+    names = {f["scenario"] for f in frames}
+    if not frames or any(n not in scns or not (scns[n].path / WORLD_STATE_FILE).is_file() for n in names):
+        return False
+    if any("stem" in f and (f["frame"] >= len(scns[f["scenario"]].stems) or scns[f["scenario"]].stems[f["frame"]] != f["stem"])
+           for f in frames):
+        return False  # saved predictions of other data under the same scenario names
+    for f in frames:
+        f["world_boxes"], f["ego_pose"] = base.world_vehicles(scns[f["scenario"]], int(f["frame"]), int(f["ego_id"]))
+    return True
 
 
 def _gt_record(boxes, ids, cls, dc=None) -> dict:
@@ -150,14 +168,17 @@ def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> 
 
 def results_dict(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc: dict) -> dict:
     """The content of results.json: AP (both orders), stability, communication, latency, context."""
-    return {**run_figures(run, cfg.data.gt), **run_context(run, cfg, wild, split, model_desc)}
+    return {**run_figures(run, cfg.data.gt, cfg.post.score_threshold), **run_context(run, cfg, wild, split, model_desc)}
 
 
-def run_figures(run: dict, gt: str) -> dict:
+def run_figures(run: dict, gt: str, score_threshold: float | None = None) -> dict:
     """What results.json measures of a streamed run (or of saved predictions): AP in both orders
-    with the per-scenario match records, recall by visibility where the GT has classes, temporal
-    stability, communication, latency."""
+    with the per-scenario match records, recall by visibility where the GT has classes, the
+    ghost rate where the frames carry the world state (``score_threshold``: the run's
+    ``post.score_threshold``), temporal stability, communication, latency."""
     res = evaluate(run["frames"], per_scenario=True)
+    if score_threshold is not None and (ghosts := ghost_rate(run["frames"], score_threshold)) is not None:
+        res["ghosts"] = ghosts
     if gt == "recent":
         dets = sum(len(f["pred_scores"]) for f in run["frames"])
         res["dont_care"] = {"boxes": int(sum(len(f.get("dc_boxes", ())) for f in run["frames"])),
@@ -205,9 +226,29 @@ def results_from_predictions(path) -> dict:
 
     pred = load_predictions(path)
     ctx = pred["context"]["results"]
+    if pred["frames"] and pred["frames"][0].get("world_boxes") is None:
+        _attach_recorded_world(pred["frames"], pred["context"])
     run = {"frames": pred["frames"], "bytes": [f["bytes"] for f in pred["frames"]],
            "latency_ms": [f["latency_ms"] for f in pred["frames"]]}
-    return {**run_figures(run, ctx["ground_truth"]), **ctx}
+    post = (pred["context"].get("config") or {}).get("post") or {}
+    return {**run_figures(run, ctx["ground_truth"], post.get("score_threshold")), **ctx}
+
+
+def _attach_recorded_world(frames: list, context: dict) -> None:
+    """Predictions saved without the world state: read it from the dataset their context names,
+    where that folder is still there and holds the same frames (else no ghost rate)."""
+    from ..config import config_from_dict, upgrade_stored
+    from ..data.dataset import DatasetError
+
+    root, split = context["results"].get("dataset"), context["results"].get("split")
+    if not root or not split or not (Path(root) / split).is_dir() or "config" not in context:
+        return
+    try:
+        cfg = config_from_dict(upgrade_stored(context["config"]), "the predictions' stored config")
+        if not attach_world(frames, CoopDataset(cfg.data, cfg.wild, split, root=root)):
+            log.info("%s/%s: not the predictions' frames or no world state; no ghost rate", root, split)
+    except DatasetError as exc:
+        log.info("no ghost rate: %s", exc)
 
 
 class ResultsReadError(ValueError):

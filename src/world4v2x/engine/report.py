@@ -13,7 +13,13 @@ def extras_line(r: dict) -> str:
     s, c, lat = r["stability"], r["communication"], r["latency_ms_per_frame"]
     return (f"stability: flip rate {s['flip_rate']:.3f} over {s['pairs']} consecutive GT pairs, centre jitter "
             f"{s['centre_jitter_m']:.3f} m; communication {c['mean_mb_per_frame']:.3f} MB/frame "
-            f"(log2 bytes {c['log2_bytes']:.1f}); latency {lat['median']:.1f} ms/frame (median)\n")
+            f"(log2 bytes {c['log2_bytes']:.1f}); latency {lat['median']:.1f} ms/frame (median)"
+            + (f"; {ghost_phrase(r['ghosts'])}" if r.get("ghosts") else "") + "\n")
+
+
+def ghost_phrase(g: dict) -> str:
+    return (f"ghosts {g['per_frame']:.2f}/frame (detections >= {g['distance_m']:g} m from every vehicle of the world "
+            f"state), each lasting {g['mean_frames']:.1f} frames on average, longest {g['longest']}")
 
 
 def agents_in_ego_frame(fin) -> list:
@@ -119,10 +125,13 @@ def demo_report(results, comparisons, curves, timings, ckpts, missing, data, tra
             lines.append(f"| {a} | {b} | " + bootstrap_cells(cmp) + " |")
         lines += ["", "`*`: the interval excludes zero.", ""]
     lines += ["## Stability, communication, latency (async)", "",
-              "| Method | flip rate | centre jitter (m) | MB/frame | log2 bytes | ms/frame |", "|---|---|---|---|---|---|"]
+              "| Method | flip rate | centre jitter (m) | ghosts/frame | ghost frames (mean) | MB/frame | log2 bytes | ms/frame |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         a = r["async"]
-        lines.append(f"| {name} | {a['stability']['flip_rate']:.3f} | {a['stability']['centre_jitter_m']:.3f} | "
+        g = a.get("ghosts")
+        ghosts = f"{g['per_frame']:.2f} | {g['mean_frames']:.1f}" if g else "- | -"
+        lines.append(f"| {name} | {a['stability']['flip_rate']:.3f} | {a['stability']['centre_jitter_m']:.3f} | {ghosts} | "
                      f"{a['communication']['mean_mb_per_frame']:.3f} | {a['communication']['log2_bytes']:.1f} | "
                      f"{a['latency_ms_per_frame']['median']:.1f} |")
     if visibility:

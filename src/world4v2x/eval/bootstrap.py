@@ -149,6 +149,33 @@ def flip_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float 
     return _pooled_intervals(recs, rate, _draws(len(names), n_boot, seed), level)[0] | {"scenarios": len(names)}
 
 
+def ghost_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict | None:
+    """Ghosts per frame (``eval.ghosts``) of A minus B, with the same scenario resampling as
+    ``pooled_bootstrap`` (a replicate's rate is its ghosts over its frames); lower is better.
+    Not in %: ghosts per frame. None when a result has no ghost counts (no world state)."""
+    if not pairs or any("per_scenario" not in (r.get("ghosts") or {}) for pr in pairs for r in pr):
+        return None
+    for res_a, res_b in pairs:
+        _check_pair(res_a, res_b)
+        if set(res_a["ghosts"]["per_scenario"]) != set(res_b["ghosts"]["per_scenario"]):
+            raise CompareError("the two results' ghost counts cover different scenarios: same split needed")
+    names = sorted(pairs[0][0]["ghosts"]["per_scenario"])
+
+    def counts(r):
+        per = r["ghosts"]["per_scenario"]
+        return (np.array([per[n]["ghosts"] for n in names], dtype=np.float64),
+                np.array([per[n]["frames"] for n in names], dtype=np.float64))
+
+    def rate(c, idx):
+        g, f = c[0][idx].sum(), c[1][idx].sum()
+        return g / f if f > 0 else 0.0
+
+    recs = [(counts(a), counts(b)) for a, b in pairs]
+    iv = _pooled_intervals(recs, rate, _draws(len(names), n_boot, seed), level)[0]
+    unscale = {k: (v / 100 if isinstance(v, float) else [x / 100 for x in v] if k == "per_seed" else v) for k, v in iv.items()}
+    return unscale | {"scenarios": len(names)}
+
+
 def _check_pair(res_a: dict, res_b: dict) -> None:
     for name, r in (("A", res_a), ("B", res_b)):
         if "per_scenario" not in r:
@@ -212,6 +239,10 @@ def compare_table(cmp: dict, setting: str, label_a: str, label_b: str) -> str:
     if f:
         lines.append(f"| flip rate % (lower is steadier) | - | {f['a']:.2f} | {f['b']:.2f} | {f['diff']:+.2f} | "
                      f"[{f['low']:+.2f}, {f['high']:+.2f}] | {'yes' if f['excludes_zero'] else 'no'} |")
+    g = cmp.get("ghosts")
+    if g:
+        lines.append(f"| ghosts per frame (lower is better) | - | {g['a']:.2f} | {g['b']:.2f} | {g['diff']:+.2f} | "
+                     f"[{g['low']:+.2f}, {g['high']:+.2f}] | {'yes' if g['excludes_zero'] else 'no'} |")
     for name, row in (cmp.get("recall") or {}).items():
         if name == "scenarios":
             continue

@@ -16,6 +16,9 @@ Per scenario, frames in stream order; ragged per-frame lists are stored flat wit
 ``gt_ids``          (M,) CARLA actor ids; ``gt_class`` (M,) visibility class index where the
                     ground truth has one (``data.gt: all`` / ``recent``), else -1
 ``dc_boxes``        (K, 7) float32 don't-care boxes (``dc_offsets``; ``data.gt: recent`` only)
+``world_boxes``     (W, 7) float32 every vehicle of the simulator's world state, ego frame
+                    (``world_offsets``), and ``ego_pose`` (F, 4, 4) ego LiDAR to world: what the
+                    ghost rate needs (simulated data only; ``has_world_state`` in the index)
 ``bytes``           (F,) what the non-ego agents sent in the frame
 ``latency_ms``      (F,) the model's time for the frame
 ==================  ============================================================================
@@ -64,8 +67,9 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
         by_scn.setdefault(f["scenario"], []).append(i)
     has_class = any(f.get("gt_class") is not None for f in frames)
     has_dc = any(f.get("dc_boxes") is not None for f in frames)
+    has_world = bool(frames) and all(f.get("world_boxes") is not None for f in frames)
     index = {"format": FORMAT, "box_layout": BOX_LAYOUT, "setting": setting, "gt_has_class": has_class,
-             "gt_has_dont_care": has_dc, "context": context, "scenarios": {}}
+             "gt_has_dont_care": has_dc, "has_world_state": has_world, "context": context, "scenarios": {}}
     for scn, idx in by_scn.items():
         fr = [frames[i] for i in idx]
         cls = [f["gt_class"] if f.get("gt_class") is not None else np.full(len(f["gt_boxes"]), -1) for f in fr]
@@ -85,6 +89,10 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
             "bytes": np.asarray([run["bytes"][i] for i in idx], np.float64),
             "latency_ms": np.asarray([run["latency_ms"][i] for i in idx], np.float64),
         }
+        if has_world:
+            arrays["world_boxes"] = _stack([f["world_boxes"] for f in fr], 7, np.float32)
+            arrays["world_offsets"] = _offsets([len(f["world_boxes"]) for f in fr])
+            arrays["ego_pose"] = np.asarray([f["ego_pose"] for f in fr], np.float64).reshape(-1, 4, 4)
         if has_dc:
             dc = [f["dc_boxes"] if f.get("dc_boxes") is not None else np.zeros((0, 7)) for f in fr]
             arrays["dc_boxes"] = _stack(dc, 7, np.float32)
@@ -125,6 +133,7 @@ def load_predictions(path) -> dict:
     folder, doc = _index(path)
     has_class = bool(doc.get("gt_has_class"))
     has_dc = bool(doc.get("gt_has_dont_care"))
+    has_world = bool(doc.get("has_world_state"))
     frames = []
     for scn, entry in doc["scenarios"].items():
         f = folder / str(entry.get("file", ""))
@@ -134,12 +143,12 @@ def load_predictions(path) -> dict:
         except (OSError, ValueError, KeyError, EOFError) as exc:
             raise PredictionsError(f"{f}: cannot read the scenario's predictions ({exc})") from exc
         need = ("frame", "stem", "ego_id", "agent_ids", "agent_offsets", "boxes", "scores", "det_offsets", "gt_boxes",
-                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms") + (("dc_boxes", "dc_offsets") if has_dc else ())
+                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms") + (("dc_boxes", "dc_offsets") if has_dc else ()) + (("world_boxes", "world_offsets", "ego_pose") if has_world else ())
         missing = [k for k in need if k not in a]
         if missing:
             raise PredictionsError(f"{f}: lacks the array(s) {', '.join(missing)}")
         n = len(a["frame"])
-        for k in ("agent_offsets", "det_offsets", "gt_offsets") + (("dc_offsets",) if has_dc else ()):
+        for k in ("agent_offsets", "det_offsets", "gt_offsets") + (("dc_offsets",) if has_dc else ()) + (("world_offsets",) if has_world else ()):
             if len(a[k]) != n + 1:
                 raise PredictionsError(f"{f}: '{k}' has {len(a[k])} entries, expected frames + 1 = {n + 1}")
         ao, do, go = a["agent_offsets"], a["det_offsets"], a["gt_offsets"]
@@ -156,4 +165,7 @@ def load_predictions(path) -> dict:
             })
             if has_dc:
                 frames[-1]["dc_boxes"] = a["dc_boxes"][a["dc_offsets"][i]:a["dc_offsets"][i + 1]].astype(np.float64)
+            if has_world:
+                frames[-1]["world_boxes"] = a["world_boxes"][a["world_offsets"][i]:a["world_offsets"][i + 1]].astype(np.float64)
+                frames[-1]["ego_pose"] = a["ego_pose"][i]
     return {"setting": doc.get("setting"), "context": doc.get("context", {}), "frames": frames}

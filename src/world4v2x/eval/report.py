@@ -14,7 +14,7 @@ def ap_table(results: dict, title: str = "") -> str:
 
 def method_table(rows: dict, order: str = "global", labels: dict | None = None) -> str:
     """Paper Table 1 shape: rows = methods, columns = sync/async AP@0.5 and AP@0.7, then the
-    async MB per frame and flip rate when the results hold them.
+    async MB per frame and flip rate, and the async ghosts per frame, when the results hold them.
 
     ``rows``: method -> {"sync": evaluate-output, "async": evaluate-output}; ``labels``: method ->
     what the row is (a column when given).
@@ -22,9 +22,11 @@ def method_table(rows: dict, order: str = "global", labels: dict | None = None) 
     label = {"global": "global sort: all detections of the split ranked by score (the standard)",
              "local": "local sort: per-frame lists in frame order (OpenCOOD default, OPV2V paper)"}[order]
     extra = any("communication" in (r.get("async") or {}) for r in rows.values())
+    ghosts = any("ghosts" in (r.get("async") or {}) for r in rows.values())
     head = "| Method |" + (" what |" if labels else "") + " Sync AP@0.5 | Sync AP@0.7 | Async AP@0.5 | Async AP@0.7 |"
     head += " MB/frame | flip rate |" if extra else ""
-    out = [f"AP in %, {label}", "", head, "|---|" + ("---|" if labels else "") + "---|" * (6 if extra else 4)]
+    head += " ghosts/frame |" if ghosts else ""
+    out = [f"AP in %, {label}", "", head, "|---|" + ("---|" if labels else "") + "---|" * (4 + 2 * extra + ghosts)]
     for name, r in rows.items():
         cells = [labels.get(name, "")] if labels else []
         for setting in ("sync", "async"):
@@ -35,6 +37,9 @@ def method_table(rows: dict, order: str = "global", labels: dict | None = None) 
             a = r.get("async") or {}
             cells.append(f"{a['communication']['mean_mb_per_frame']:.3f}" if "communication" in a else "-")
             cells.append(f"{a['stability']['flip_rate']:.3f}" if "stability" in a else "-")
+        if ghosts:
+            g = (r.get("async") or {}).get("ghosts")
+            cells.append(f"{g['per_frame']:.2f}" if g else "-")
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
