@@ -154,6 +154,22 @@ def test_a_model_without_memory_exports_and_streams(tiny_data, tmp_path):
         _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
 
 
+def test_the_ego_graph_feeds_back_the_fused_map_where_the_model_does(tiny_data, tmp_path):
+    """``model.tce.feedback: fused``: the graph's memory output is X^, streamed like PyTorch."""
+    torch.manual_seed(4)
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.cdr.inference_noise=false", "model.tce.feedback=fused"])
+    model = build_model(cfg)
+    _random_stats(model)
+    ck = save_checkpoint(tmp_path / "fused.pt", model=model, cfg=cfg)
+    export_onnx(ck, tmp_path / "fused.onnx")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
+    ort = OnnxRuntimeModel(model, cfg, tmp_path / "fused.onnx")
+    ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
+    for i in range(4):
+        batch = collate([ds[i]])
+        _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
+
+
 def test_eval_backend_onnxruntime_gives_the_same_ap(tiny_model, tiny_data, tmp_path, capsys):
     ck, folder = tiny_model
     assert folder == Path(ck).with_name("m.onnx")  # the default place: found without --onnx

@@ -348,3 +348,20 @@ def test_burn_in_runs_the_model_as_deployed_without_gradient(tiny_cfg):
     # a clip loaded without its burn-in frames is an error, not frames silently dropped
     with pytest.raises(ValueError, match="burn-in frames"):
         ClipObjective(model, cfg)(steps[2:])
+
+
+def test_the_memory_feeds_back_f_or_the_fused_map(tiny_cfg, clip_steps):
+    """``model.tce.feedback``: the state carries F(t) (the paper's recurrence, the default) or the
+    aggregated X^(t) (the exported ego graph: tests/test_deploy.py)."""
+    refined = build_model(tiny_cfg).eval()
+    out = refined(clip_steps[0])
+    assert not torch.allclose(out.recon, out.x_hat)  # CDR changes the map, so the two choices differ
+    torch.testing.assert_close(out.state.recon, out.recon)
+    cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(
+        tiny_cfg.model, tce=dataclasses.replace(tiny_cfg.model.tce, feedback="fused")))
+    fused = build_model(cfg).eval()
+    fused.load_state_dict(refined.state_dict())  # same parameters: only what is fed back differs
+    out_f = fused(clip_steps[0])
+    torch.testing.assert_close(out_f.recon, out.recon)  # the first frame is the same
+    torch.testing.assert_close(out_f.state.recon, out_f.x_hat)
+    assert not torch.allclose(fused(clip_steps[1], out_f.state).maps["heatmap"], refined(clip_steps[1], out.state).maps["heatmap"])

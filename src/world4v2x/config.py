@@ -119,6 +119,10 @@ class TCEConfig:
     hidden_channels: int = 64
     phi_layers: int = 2
     gru_layers: int = 2
+    # what the memory carries to t + 1 beside H and Phi reads there: refined, F(t) (the paper's
+    # Phi(H(t-1), X^(t), F(t-1))); fused, X^(t) (the aggregated observation: a box the refinement
+    # made up is not fed back to re-create itself)
+    feedback: Literal["refined", "fused"] = "refined"
 
 
 @dataclass

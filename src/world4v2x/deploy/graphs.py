@@ -89,11 +89,11 @@ class EgoGraph(nn.Module):
         if net.tce is not None:
             hidden = [warp_bev(h, motion, rng) for h in memory[:-1]]
             recon = warp_bev(memory[-1], motion, rng)
-        _, _, _, hidden, f, maps, _ = net.aggregate_and_refine(xw, mw, valid, None, hidden, recon, None, None)
+        x_hat, _, _, hidden, f, maps, _ = net.aggregate_and_refine(xw, mw, valid, None, hidden, recon, None, None)
         (boxes, scores), = decode_boxes(maps, net.grid, net.top_k)
         if net.tce is None:
             return boxes, scores
-        return (boxes, scores, *hidden, f)
+        return (boxes, scores, *hidden, net.fed_back(x_hat, f))
 
 
 def memory_names(model) -> list[str]:

@@ -135,6 +135,7 @@ class World4V2X(nn.Module):
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels
+        self.feedback = m.tce.feedback
         self.cdr_cfg = m.cdr
         if m.cdr.enabled:
             self.scheduler = DDIMScheduler(m.cdr.steps, m.cdr.alpha_bar_final, m.cdr.schedule)
@@ -224,9 +225,15 @@ class World4V2X(nn.Module):
             if self.history_frames > 0:
                 hist = [own.float()] + hist[: self.history_frames - 1]
                 hvalid = torch.cat([torch.ones_like(hvalid[:, :1]), hvalid[:, :-1]], dim=1)
-            new_state = WorldState(hidden, f if self.tce is not None else None, state.keys, hist, hvalid,
+            carried = self.fed_back(x_hat, f) if self.tce is not None else None
+            new_state = WorldState(hidden, carried, state.keys, hist, hvalid,
                                    comm.memory if comm.memory is not None else state.memory)
         return ModelOutput(maps, x_hat, m_hat, belief, f, self._messages(batch, comm.messages), new_state, denoise_loss)
+
+    def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),
+        or the aggregated X^(t)."""
+        return f if self.feedback == "refined" else x_hat
 
     def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None):
         """Steps 4-7 on the maps in the ego frame: aggregation (X^, M^, U^), TCE on the warped
