@@ -71,3 +71,13 @@ def handmade(tmp_path) -> Path:
         write_frame(scn / "-1", stem, [0, 30, 4.5, 0, 0, 0], {}, pts, rsu=True)
         write_frame(scn / "30", stem, [x0 + 500, 0, 1.9, 0, 0, 0], {300: vehicle(x0 + 505, 0)}, pts)
     return root
+
+
+@pytest.fixture(scope="session")
+def urban(tmp_path_factory):
+    """Four test scenarios of the urban preset (12 frames each, seconds to write)."""
+    from world4v2x.sim import simulate_dataset
+
+    root = tmp_path_factory.mktemp("urban")
+    simulate_dataset(root, "urban", scenarios=4, frames=12, seed=7, progress=False, splits=["test"])
+    return root

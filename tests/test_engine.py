@@ -176,7 +176,7 @@ def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
     assert load_config("demo_framewise_coarse").model.encoder.layer_strides[0] == 2  # 1.6 m
 
 
-def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
+def test_demo_pipeline_on_tiny(tiny_data, urban, tmp_path):
     from world4v2x.engine.demo import TrainStep, run_demo
 
     marker = tiny_data / ".world4v2x-demo-complete"
@@ -191,7 +191,7 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     report = run_demo(out=tmp_path / "demo", data=tiny_data, progress=False, rows=rows, recipe=recipe, train_models=True,
                       overrides=["train.max_steps=2", "train.eval_every=0"], sweep_frames=6,
                       sweep_levels={"delay": (0.0, 200.0), "loss": (0.0, 0.5), "noise": (0.0, 0.2)},
-                      bandwidth_levels={"dense": (0.0, 0.9)})
+                      bandwidth_levels={"dense": (0.0, 0.9)}, urban=None)
     text = report.read_text()
     assert "| world4v2x |" in text and "| framewise |" in text and "| single |" in text
     assert "global sort" in text and "local sort" in text and "Not available" in text and "no_tce" in text
@@ -226,9 +226,13 @@ def test_demo_pipeline_on_tiny(tiny_data, tmp_path):
     for n in ("world4v2x", "single"):
         (ship / f"{n}.pt").write_bytes((tmp_path / "demo" / n / "latest.pt").read_bytes())
     report = run_demo(out=tmp_path / "demo2", data=tiny_data, progress=False, rows=rows, checkpoints_dir=ship, sweep_levels={},
-                      bandwidth_levels={"dense": (0.0,)})
+                      bandwidth_levels={"dense": (0.0,)}, urban=urban)
     text = report.read_text()
     assert "shipped checkpoints" in text and "| single |" in text and "framewise" in text.split("Not available")[1]
+    # the occlusion animation on urban data: the scenario where a vehicle stays hidden longest
+    occ = json.loads((tmp_path / "demo2" / "results.json").read_text())["urban_occlusion"]
+    assert occ["frames"] >= 1 and occ["file"].endswith("urban_occlusion.gif") and "Beyond the sensors" in text
+    assert (tmp_path / "demo2" / "urban_occlusion.gif").stat().st_size > 5000
 
 
 def test_each_row_is_compared_with_the_world4v2x_row_of_its_own_grid():

@@ -54,16 +54,6 @@ def test_dont_care_never_takes_a_detection_that_overlaps_a_gt_box_more():
     assert evaluate([far])["num_pred"] == 1
 
 
-@pytest.fixture(scope="module")
-def urban(tmp_path_factory):
-    """One test scenario of the urban preset (12 frames, seconds to write)."""
-    from world4v2x.sim import simulate_dataset
-
-    root = tmp_path_factory.mktemp("urban")
-    simulate_dataset(root, "urban", scenarios=4, frames=12, seed=7, progress=False, splits=["test"])
-    return root
-
-
 def _samples(root, gt):
     cfg = load_config("urban", [f"data.root={root}", f"data.gt={gt}"])
     ds = CoopDataset(cfg.data, cfg.wild, "test", root=root)
@@ -164,3 +154,35 @@ def test_compare_bootstraps_recall_by_visibility_class():
     v = out["visible"]["recall@0.5"]
     assert v["diff"] == 0.0 and v["excludes_zero"] is False
     assert "unseen" not in out and out["scenarios"] == 5
+
+
+def test_the_longest_disappearance_is_found_and_animated_with_the_maps(urban, tmp_path):
+    """The main job's moving Fig. 6: the run of frames in which a vehicle, seen just before, is
+    in range but hit by no member agent, checked frame by frame against ``data.gt: all``."""
+    import dataclasses
+    from pathlib import Path
+
+    from world4v2x.data.stats import longest_disappearance
+    from world4v2x.engine.animate import animate_disappearance
+
+    cfg = load_config("tiny", [f"data.root={urban}"])
+    where = longest_disappearance(cfg)
+    assert where is not None and where["frames"] >= 1
+    sync = dataclasses.replace(cfg.wild, setting="sync")
+    ds = CoopDataset(dataclasses.replace(cfg.data, gt="all"), sync, "test")
+    scn = ds.find_scenario(where["scenario"])
+    ego = ds.test_ego(scn)
+
+    def cls(t):
+        s = ds.sample(scn, t, ego, sync)
+        c = dict(zip(s.gt_ids.tolist(), s.gt_class.tolist())).get(where["vehicle"])
+        return None if c is None else GT_CLASSES[c]
+
+    first, n = where["first_frame"], where["frames"]
+    assert cls(first - 1) == "visible"
+    assert all(cls(t) in ("occluded_recent", "unseen") for t in range(first, first + n))
+    if first + n < len(scn):
+        assert (cls(first + n) == "visible") == where["seen_again"]
+    ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
+    occ = animate_disappearance(ck, urban, tmp_path / "occ.gif", max_frames=3, progress=False)
+    assert occ["scenario"] == where["scenario"] and Path(occ["file"]).stat().st_size > 5000

@@ -272,7 +272,7 @@ def _cmd_demo(a) -> int:
             raise ValueError(f"demo --rows: unknown row(s) {', '.join(bad)} (known: {', '.join(ALL_ROWS)})")
         rows = {r: ALL_ROWS[r] for r in a.rows}
     run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers, seed=a.seed,
-             sweep_frames=a.sweep_frames, rows=rows, force=a.force)
+             sweep_frames=a.sweep_frames, rows=rows, force=a.force, urban=None if a.no_urban else a.urban)
     return 0
 
 
@@ -454,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=COUNT, default=2, help="simulator processes")
     s.add_argument("--seed", type=NONNEG, default=0, help="simulator seed when the data folder has to be written")
     s.add_argument("--sweep-frames", type=NONNEG, default=160, help="test frames of the delay / loss / noise sweeps (0: all)")
+    s.add_argument("--urban", default="data/urban", help="urban test data for the occlusion animation (simulated there if missing)")
+    s.add_argument("--no-urban", action="store_true", help="skip the urban occlusion animation")
     s.add_argument("--rows", nargs="+", default=None,
                    help="report only these rows (default: every shipped row; with --train: the Table 2 rows)")
     s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")

@@ -678,6 +678,15 @@ class CoopDataset:
                 cls[i] = GT_CLASSES.index("unseen")
         return gt, ids, cls
 
+    def visibility(self, scn: Scenario, t: int, ego: int, wild: WildConfig | None = None):
+        """The vehicles of ``data.gt: all`` at frame ``t`` (in range, ego frame) as ((M,) ids,
+        (M,) class indices into ``GT_CLASSES``), without reading a cloud."""
+        wild = wild or self.wild
+        metas_t = {a: self._meta(scn, a, t) for a in scn.agents}
+        ego_pose = np.asarray(metas_t[ego]["lidar_pose"], dtype=np.float64)
+        _, ids, cls = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
+        return ids, cls
+
     def world_vehicles(self, scn: Scenario, t: int, ego: int):
         """Every vehicle of the world state at frame ``t`` (the ego and CAVs included, no range
         cut) as ((M, 7) boxes in the ego LiDAR frame, (4, 4) ego LiDAR to world), or None where the

@@ -57,6 +57,44 @@ def split_stats(cfg: Config, split: str) -> dict:
     return out
 
 
+def longest_disappearance(cfg: Config, split: str = "test") -> dict | None:
+    """Where a vehicle disappears behind an occluder for longest: over the split's evaluation
+    streams (test ego, sync), the longest run of consecutive frames in which a vehicle stays in
+    range but no member agent hits it (``occluded_recent`` or ``unseen``), right after a frame in
+    which one did; a run after which the vehicle is visible again (it came back out) is preferred
+    to one that ends otherwise (it left the range or the scenario ended). ``{"scenario", "vehicle",
+    "first_frame", "frames", "seen_again"}``, or None without a world state."""
+    sync = dataclasses.replace(cfg.wild, setting="sync")
+    scenarios = index_split(cfg.data.root, split)
+    if not scenarios or not all((s.path / WORLD_STATE_FILE).is_file() for s in scenarios):
+        return None
+    ds = CoopDataset(dataclasses.replace(cfg.data, gt="all"), sync, split)
+    visible, hidden = GT_CLASSES.index("visible"), (GT_CLASSES.index("occluded_recent"), GT_CLASSES.index("unseen"))
+    best = None
+    for scn in ds.scenarios:
+        ego = ds.test_ego(scn)
+        runs: dict = {}  # vehicle -> (first hidden frame, frames hidden so far) of its open run
+        last: dict = {}  # vehicle -> its class in the previous frame
+        for t in range(len(scn) + 1):
+            ids, cls = ds.visibility(scn, t, ego, sync) if t < len(scn) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            now = dict(zip(ids.tolist(), cls.tolist()))
+            for v in list(runs):  # runs that end here: the vehicle is seen again, or leaves range / the scenario
+                if now.get(v) not in hidden:
+                    first, n = runs.pop(v)
+                    again = now.get(v) == visible
+                    if best is None or (again, n) > (best["seen_again"], best["frames"]):
+                        best = {"scenario": scn.name, "vehicle": int(v), "first_frame": first, "frames": n,
+                                "seen_again": again}
+            for v, c in now.items():
+                if c in hidden:
+                    if v in runs:
+                        runs[v] = (runs[v][0], runs[v][1] + 1)
+                    elif last.get(v) == visible:
+                        runs[v] = (t, 1)
+            last = now
+    return best
+
+
 def dataset_stats(cfg: Config, splits=None) -> dict:
     """Every split present under ``cfg.data.root`` (or those named) -> {split: split_stats}."""
     root = Path(cfg.data.root)

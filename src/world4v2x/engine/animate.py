@@ -83,6 +83,24 @@ def animate(source, data, out, split: str = "test", scenario: str | None = None,
     return path
 
 
+def animate_disappearance(source, data, out, split: str = "test", setting: str = "async", max_frames: int = 0,
+                          progress: bool = True) -> dict | None:
+    """The paper's Fig. 6, moving: the scenario of ``data`` where a vehicle stays hidden behind an
+    occluder for longest (``data.stats.longest_disappearance``), streamed by the model with the
+    maps (M^, |h|) beside the frame and the ground truth that remembers (``data.gt: recent``, GT
+    coloured by visibility class). Returns where (scenario, vehicle, frames) plus ``file``, or None
+    where the data has no world state."""
+    from ..data.stats import longest_disappearance
+
+    _, cfg, _ = load_trained(source, ["data.gt=recent"], str(data))
+    where = longest_disappearance(cfg, split)
+    if where is None:
+        return None
+    path = animate(source, data, out, split, where["scenario"], setting, maps=True, max_frames=max_frames,
+                   overrides=["data.gt=recent"], progress=progress)
+    return {**where, "file": str(path), "checkpoint": str(source), "setting": setting}
+
+
 def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Path:
     import dataclasses
 

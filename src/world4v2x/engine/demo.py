@@ -138,10 +138,13 @@ BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "where2comm", "ermvp", "confi
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
              recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160,
-             sweep_levels: dict | None = None, bandwidth_levels: dict | None = None, force: bool = False) -> Path:
+             sweep_levels: dict | None = None, bandwidth_levels: dict | None = None, force: bool = False,
+             urban: str | None = "data/urban") -> Path:
     """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
     ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
-    bootstrap over the test scenarios, write report.md with the figures.
+    bootstrap over the test scenarios, write report.md with the figures; with ``urban`` (a folder,
+    the urban test split simulated there when missing) the animation of the urban scenario where a
+    vehicle stays hidden longest (``urban_occlusion.gif``).
 
     ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` / ``sweep_levels`` ({kind:
     levels}, only those kinds) exist for tests.
@@ -225,6 +228,16 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     if bandwidth:
         plot_bandwidth(bandwidth, out / "bandwidth.png")
     timings["visibility_and_sweeps_s"] = time.time() - t
+    occlusion = None
+    if urban is not None and "world4v2x" in ckpts:
+        from .animate import animate_disappearance
+
+        t = time.time()
+        _ensure_data(Path(urban), "urban", workers, progress, ("test",), seed)
+        own = REPO / "checkpoints" / "urban" / "world4v2x.pt"  # a model trained on urban, where one is shipped
+        occlusion = animate_disappearance(own if own.is_file() and not train_models else ckpts["world4v2x"], urban,
+                                          out / "urban_occlusion.gif", progress=progress)
+        timings["urban_animation_s"] = time.time() - t
     reused = cache.hits
     # every row against World4V2X, and each World4V2X variant against its own Model 3 control
     done: dict = {}
@@ -246,7 +259,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     write_json({"results": slim, "comparisons_vs_world4v2x": comparisons, "comparison_reference": references,
                 "comparisons_pairs": {f"{a} - {b}": c for (a, b), c in pair_cmp.items()}, "pose_noise_ap07_global": curves,
                 "visibility_async": vis_slim, "sweeps": sweeps, "sweep_frames": sweep_frames, "bandwidth": bandwidth,
-                "timings": timings, "runs_reused": reused, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
+                "urban_occlusion": occlusion, "timings": timings, "runs_reused": reused, "checkpoints": {k: str(v) for k, v in ckpts.items()}, "not_available": missing},
                out / "results.json")
     for name, rs in results.items():  # full results (with the per-scenario records) for `world4v2x compare`
         write_json(rs, out / f"results_{name}.json")
@@ -255,7 +268,8 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
 
     report = demo_report(results, comparisons, curves, timings, ckpts, missing, data, train_models, rows, visibility, sweeps,
                          sweep_frames, bandwidth, pair_cmp, references, reused, WORLD4V2X_ROWS,
-                         {k: sweep_table(v, k) for k, v in sweeps.items()}, bandwidth_table(bandwidth) if bandwidth else "")
+                         {k: sweep_table(v, k) for k, v in sweeps.items()}, bandwidth_table(bandwidth) if bandwidth else "",
+                         occlusion)
     (out / "report.md").write_text(report)
     print(report)  # the command's own output: the report
     log.info("wrote %s", out / "report.md")

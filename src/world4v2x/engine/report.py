@@ -80,7 +80,7 @@ def bootstrap_cells(cmp: dict) -> str:
 
 def demo_report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,
             sweep_frames=0, bandwidth=None, pairs=None, references=None, reused=0, reference_rows=(),
-                sweep_tables=None, bandwidth_md="") -> str:
+                sweep_tables=None, bandwidth_md="", occlusion=None) -> str:
     """The main job's report.md. ``references``: row -> the World4V2X row it was compared with
     (every row of ``comparisons``); ``reference_rows``: the rows that are references themselves;
     ``sweep_tables`` (kind -> markdown) and ``bandwidth_md``: the sweeps' and the curve's own tables."""
@@ -166,6 +166,14 @@ def demo_report(results, comparisons, curves, timings, ckpts, missing, data, tra
                   "Each method at several levels of its own bandwidth setting (an evaluation override: the weights "
                   "are the same). World4V2X sends only the cells whose observability M exceeds the threshold.", "",
                   bandwidth_md, "![bandwidth](bandwidth.png)", ""]
+    if occlusion:
+        o = occlusion
+        lines += ["", "## Beyond the sensors: a vehicle hidden behind an occluder (urban)", "",
+                  f"`urban_occlusion.gif`: the urban test scenario `{o['scenario']}`, where vehicle {o['vehicle']} stays "
+                  f"in range but hit by no agent for {o['frames']} frames from frame {o['first_frame']}"
+                  f"{' and then comes back into view' if o['seen_again'] else ''}; streamed by `{o['checkpoint']}` "
+                  f"({o['setting']}) with the observability M^ and the belief |h| beside the frame, ground truth that "
+                  "remembers (`--gt recent`), GT coloured by visibility class.", "", "![urban](urban_occlusion.gif)", ""]
     lines += ["", "## Figures", "",
               "- `fig5_detections.png`: consecutive async frames of the first test scenario, ego frame in metres; "
               "true positives (IoU >= 0.5) green, false positives red, missed GT dashed blue; ego, CAVs and RSUs marked",
