@@ -229,8 +229,24 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     assert "global sort" in out and "local sort" in out and "| b |" in out and "MB/frame" in out
     assert "| b | +0.00 [+0.00, +0.00]" in out  # a row against itself
     assert main(["-q", "table", f"a={tmp_path / 'ev'}", "--ref", "zz"]) == 2
-    # compare over several seeds: the same results twice per side give a zero mean difference
     ev = str(tmp_path / "ev")
+    # several seeds per row, and the ego-side latency of a benchmark JSON as a column
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"b (auto)": {"ego_side_ms": 12.34}, "c (auto)": {"ego_side_ms": 1.0}}))
+    capsys.readouterr()
+    assert main(["-q", "table", f"a={ev}", f"b={ev},{ev}", "--ref", "a", "--latency", str(bench), "--n-boot", "20"]) == 0
+    out = capsys.readouterr().out
+    ap7 = 100 * res["async"]["ap"]["0.7"]["global"]
+    assert "ego-side ms" in out and "local sort: per-frame" not in out  # several seeds: only the one table
+    assert f"| b | 2 | " in out and f"| {ap7:.2f} (" in out and "| 12 | +0.00 [+0.00, +0.00] | +0.00 [+0.00, +0.00] |" in out
+    assert "| a | 1 | " in out and " | - | - | - |" in out  # the reference: no latency entry, no difference
+    assert main(["-q", "table", f"a={ev},{ev}", f"b={ev},{ev},{ev}", "--ref", "a"]) == 2
+    assert "a has 2 seeds and b 3" in capsys.readouterr().err
+    bench.write_text(json.dumps({"a (fp32)": {"ego_side_ms": 1}, "a (bf16)": {"ego_side_ms": 2}}))
+    assert main(["-q", "table", f"a={ev}", "--latency", str(bench)]) == 2
+    assert "several entries for 'a'" in capsys.readouterr().err
+    # compare over several seeds: the same results twice per side give a zero mean difference
     capsys.readouterr()
     assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev}"]) == 0
     out = capsys.readouterr().out

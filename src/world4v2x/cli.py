@@ -203,43 +203,85 @@ def _cmd_sweep(a) -> int:
     return 0
 
 
+def _seed_pairs(ref: list, row: list, names: tuple) -> list:
+    """(ref, row) result pairs for a seed-pooled comparison: paired in seed order when both have
+    the same count, the one result of a single-seed side paired with every seed of the other."""
+    if len(ref) == len(row):
+        return list(zip(ref, row))
+    if len(ref) == 1 or len(row) == 1:
+        return [(a, b) for a in ref for b in row]
+    raise ValueError(f"table: {names[0]} has {len(ref)} seeds and {names[1]} {len(row)}; give the same number, or one")
+
+
 def _cmd_table(a) -> int:
-    """Table 1 from separately evaluated results.json files: ``name=RESULTS`` pairs."""
-    from .eval import method_table
-    from .eval.bootstrap import paired_bootstrap
+    """Table 1 from separately evaluated results.json files: ``name=RESULTS[,RESULTS...]`` (one
+    per training seed; a row's figures are the seed means)."""
+    import json as _json
+
+    from .eval import method_table, table_one
+    from .eval.bootstrap import CompareError, pooled_bootstrap
 
     rows = {}
     for item in a.results:
-        name, sep, path = item.partition("=")
-        if not sep or not name or not path:
+        name, sep, paths = item.partition("=")
+        if not sep or not name or not paths:
             print(f"error: table: '{item}' must look like NAME=RESULTS.json", file=sys.stderr)
             return 2
-        r, err = _read_results(path)
-        if err:
-            print(err, file=sys.stderr)
+        rows[name] = []
+        for path in paths.split(","):
+            r, err = _read_results(path)
+            if err:
+                print(err, file=sys.stderr)
+                return 2
+            if not all(isinstance(r.get(s), dict) and "ap" in r[s] for s in ("sync", "async")):
+                print(f"error: {path}: results need both settings (eval --setting both)", file=sys.stderr)
+                return 2
+            rows[name].append(r)
+    latency = None
+    if a.latency:
+        try:
+            bench = _json.loads(Path(a.latency).read_text())
+            latency = {}
+            for name in rows:
+                keys = [k for k in bench if k == name or k.startswith(f"{name} (")]
+                if len(keys) > 1:
+                    raise ValueError(f"several entries for '{name}' ({', '.join(keys)}): benchmark one precision")
+                if keys:
+                    latency[name] = float(bench[keys[0]]["ego_side_ms"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"error: table --latency {a.latency}: not a benchmarks/model_speed.py JSON with ego_side_ms per "
+                  f"variant ({exc})", file=sys.stderr)
             return 2
-        if not all(isinstance(r.get(s), dict) and "ap" in r[s] for s in ("sync", "async")):
-            print(f"error: {path}: results need both settings (eval --setting both)", file=sys.stderr)
-            return 2
-        rows[name] = r
-    out = [method_table(rows, "global"), method_table(rows, "local")]
+    if a.ref and a.ref not in rows:
+        print(f"error: table --ref {a.ref}: not one of {', '.join(rows)}", file=sys.stderr)
+        return 2
+    mean = {name: {s: r[0][s] for s in ("sync", "async")} for name, r in rows.items() if len(r) == 1}
+    out = []
+    if len(mean) == len(rows):  # one seed each: the two sort orders as separate tables
+        out += [method_table(mean, "global"), method_table(mean, "local")]
+    diffs = {}
     if a.ref:
-        if a.ref not in rows:
-            print(f"error: table --ref {a.ref}: not one of {', '.join(rows)}", file=sys.stderr)
+        try:
+            for name, res in rows.items():
+                if name != a.ref:
+                    pairs = _seed_pairs(rows[a.ref], res, (a.ref, name))
+                    diffs[name] = {s: pooled_bootstrap([(x[s], y[s]) for x, y in pairs], n_boot=a.n_boot) for s in ("sync", "async")}
+        except (ValueError, CompareError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
-        out += [f"{a.ref} minus each row, AP % (global sort), 95 % paired bootstrap over scenarios", "",
+        out += [f"{a.ref} minus each row, AP % (global sort), 95 % paired bootstrap over scenarios (seed means where "
+                "a row has several seeds)", "",
                 "| Row | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|"]
-        for name, r in rows.items():
-            if name == a.ref:
-                continue
+        for name, cmp in diffs.items():
             cells = []
             for s in ("sync", "async"):
-                cmp = paired_bootstrap(rows[a.ref][s], r[s])
                 for t in ("0.5", "0.7"):
-                    v = cmp["ap"][t]["global"]
+                    v = cmp[s]["ap"][t]["global"]
                     cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
             out.append(f"| {name} | " + " | ".join(cells) + " |")
-        out.append("\n`*`: the interval excludes zero.")
+        out.append("\n`*`: the interval excludes zero.\n")
+    out += ["One table (AP in %, global sort, local sort in brackets; seed means):", "",
+            table_one(rows, a.ref, diffs, latency)]
     print("\n".join(out))
     return 0
 
@@ -418,8 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=_cmd_compare)
 
     s = sub.add_parser("table", help="Table 1 (both sort orders, MB/frame, flip rate) from results.json files")
-    s.add_argument("results", nargs="+", help="NAME=RESULTS.json (or NAME=EVAL_FOLDER), in row order")
-    s.add_argument("--ref", default=None, help="also print REF minus every row with a paired bootstrap interval")
+    s.add_argument("results", nargs="+", help="NAME=RESULTS.json (or NAME=EVAL_FOLDER), in row order; "
+                   "NAME=R0,R1,R2 for several training seeds (the row shows their means)")
+    s.add_argument("--ref", default=None, help="also print REF minus every row with a paired bootstrap interval "
+                   "(seed-pooled: paired in seed order, or a one-seed side against every seed of the other)")
+    s.add_argument("--latency", default=None, help="a benchmarks/model_speed.py --json file: its ego_side_ms per "
+                   "row name, as a column")
+    s.add_argument("--n-boot", type=COUNT, default=2000, help="bootstrap replicates")
     s.set_defaults(fn=_cmd_table)
 
     s = sub.add_parser("bandwidth", help="AP@0.7 against MB per frame at each level of the models' bandwidth setting (async)")

@@ -66,3 +66,51 @@ def visibility_table(results: dict) -> str:
         for name, r in ad.items():
             out.append(f"| {name} | {r['num_gt']} | {100 * r['ap']['0.5']['global']:.2f} | {100 * r['ap']['0.7']['global']:.2f} |")
     return "\n".join(out) + "\n"
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
+
+
+def table_one(rows: dict, ref: str | None = None, diffs: dict | None = None, latency: dict | None = None) -> str:
+    """The README's Table 1 in one table: per method the seed means of sync / async AP@0.5 and
+    AP@0.7 as ``global (local)``, the async MB per frame, flip rate and ghosts per frame, the
+    ego-side latency where ``latency`` (method -> ms) has it, and ``ref`` minus the row at sync and
+    async AP@0.7 with its interval (``diffs``: method -> {setting: ``pooled_bootstrap`` output}).
+
+    ``rows``: method -> list of {"sync": evaluate-output, "async": evaluate-output}, one per
+    training seed."""
+    head = ["Row", "seeds", "sync AP@0.5", "sync AP@0.7", "async AP@0.5", "async AP@0.7", "MB/frame", "async flip rate",
+            "ghosts/frame"]
+    if latency is not None:
+        head.append("ego-side ms")
+    if ref is not None:
+        head += [f"{ref} minus the row, sync AP@0.7", f"{ref} minus the row, async AP@0.7"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, seeds in rows.items():
+        cells = [name, str(len(seeds))]
+        for setting in ("sync", "async"):
+            for thr in ("0.5", "0.7"):
+                g = _mean([100 * r[setting]["ap"][thr]["global"] for r in seeds])
+                loc = _mean([100 * r[setting]["ap"][thr]["local"] for r in seeds])
+                cells.append(f"{g:.2f} ({loc:.2f})")
+        a = [r["async"] for r in seeds]
+        mb = _mean([x["communication"]["mean_mb_per_frame"] if "communication" in x else None for x in a])
+        flip = _mean([x["stability"]["flip_rate"] if "stability" in x else None for x in a])
+        ghosts = _mean([x["ghosts"]["per_frame"] if x.get("ghosts") else None for x in a])
+        cells += ["-" if mb is None else f"{mb:.3f}", "-" if flip is None else f"{flip:.3f}",
+                  "-" if ghosts is None else f"{ghosts:.2f}"]
+        if latency is not None:
+            ms = latency.get(name)
+            cells.append("-" if ms is None else f"{ms:.0f}")
+        if ref is not None:
+            for setting in ("sync", "async"):
+                v = ((diffs or {}).get(name) or {}).get(setting)
+                if name == ref or v is None:
+                    cells.append("-")
+                else:
+                    v = v["ap"]["0.7"]["global"]
+                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
