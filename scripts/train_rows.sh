@@ -30,13 +30,16 @@ PY
 mkdir -p "$OUT"
 for name in $ROWS; do
   cfg=demo_$name; [ "$name" = world4v2x ] && cfg=demo
+  # this checkout's own file: the package may be installed (editable) from another checkout,
+  # whose configs a bare name would resolve to
+  cfg=src/world4v2x/configs/$cfg.yaml
   run="$OUT/${name}_s$SEED"
   [ -f "$run/$name.pt" ] && { echo "$name seed $SEED: done ($run/$name.pt)"; continue; }
   # the recipe is the preset's grid: a config still based on a coarse file would train another row
   "$PY" - "$cfg" <<'PY' || exit 2
 import sys
 from world4v2x.config import load_config
-cell, preset = load_config(sys.argv[1]).bev_cell, load_config("demo").bev_cell
+cell, preset = load_config(sys.argv[1]).bev_cell, load_config("src/world4v2x/configs/demo.yaml").bev_cell
 if tuple(cell) != tuple(preset):
     sys.exit(f"error: {sys.argv[1]}: BEV cells {cell[0]:g} m, the preset's are {preset[0]:g} m; base it on the "
              "preset's grid (demo.yaml / demo_maxfuse.yaml) before training it with this recipe")
