@@ -218,6 +218,7 @@ def _cmd_table(a) -> int:
     per training seed; a row's figures are the seed means)."""
     import json as _json
 
+    from .engine.report import bootstrap_cells
     from .eval import method_table, table_one
     from .eval.bootstrap import CompareError, pooled_bootstrap
 
@@ -255,10 +256,10 @@ def _cmd_table(a) -> int:
     if a.ref and a.ref not in rows:
         print(f"error: table --ref {a.ref}: not one of {', '.join(rows)}", file=sys.stderr)
         return 2
-    mean = {name: {s: r[0][s] for s in ("sync", "async")} for name, r in rows.items() if len(r) == 1}
     out = []
-    if len(mean) == len(rows):  # one seed each: the two sort orders as separate tables
-        out += [method_table(mean, "global"), method_table(mean, "local")]
+    if all(len(r) == 1 for r in rows.values()):  # one seed each: the two sort orders as separate tables
+        one = {name: r[0] for name, r in rows.items()}
+        out += [method_table(one, "global"), method_table(one, "local")]
     diffs = {}
     if a.ref:
         try:
@@ -272,13 +273,7 @@ def _cmd_table(a) -> int:
         out += [f"{a.ref} minus each row, AP % (global sort), 95 % paired bootstrap over scenarios (seed means where "
                 "a row has several seeds)", "",
                 "| Row | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|"]
-        for name, cmp in diffs.items():
-            cells = []
-            for s in ("sync", "async"):
-                for t in ("0.5", "0.7"):
-                    v = cmp[s]["ap"][t]["global"]
-                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
-            out.append(f"| {name} | " + " | ".join(cells) + " |")
+        out += [f"| {name} | {bootstrap_cells(cmp)} |" for name, cmp in diffs.items()]
         out.append("\n`*`: the interval excludes zero.\n")
     out += ["One table (AP in %, global sort, local sort in brackets; seed means):", "",
             table_one(rows, a.ref, diffs, latency)]

@@ -14,8 +14,9 @@ from ..data import CoopDataset, StreamDataset, collate
 from ..data.dataset import GT_CLASSES, DatasetError
 from ..geometry import relative_transform, transform_points
 from ..viz.animation import check_output, draw_frame, write_animation
+from .checkpoint import load_checkpoint
 from .evaluate import wild_for
-from .inference import boxes_from_output, load_trained
+from .inference import boxes_from_output, load_trained, trained_config
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +93,7 @@ def animate_disappearance(source, data, out, split: str = "test", setting: str =
     where the data has no world state."""
     from ..data.stats import longest_disappearance
 
-    _, cfg, _ = load_trained(source, ["data.gt=recent"], str(data))
+    cfg = trained_config(load_checkpoint(source), ["data.gt=recent"], str(data))
     where = longest_disappearance(cfg, split)
     if where is None:
         return None

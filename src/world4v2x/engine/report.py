@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..config import Config
 from ..eval import method_table
+from ..eval.report import interval_cell
 
 
 def extras_line(r: dict) -> str:
@@ -70,12 +71,9 @@ def bev_cell(results: dict, name: str) -> list | None:
 
 
 def bootstrap_cells(cmp: dict) -> str:
-    cells = []
-    for s in ("sync", "async"):
-        for thr in ("0.5", "0.7"):
-            v = cmp[s]["ap"][thr]["global"]
-            cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
-    return " | ".join(cells)
+    """A minus B at sync / async AP@0.5 and AP@0.7 (global) as table cells; ``cmp``: setting ->
+    ``pooled_bootstrap`` output."""
+    return " | ".join(interval_cell(cmp[s]["ap"][thr]["global"]) for s in ("sync", "async") for thr in ("0.5", "0.7"))
 
 
 def demo_report(results, comparisons, curves, timings, ckpts, missing, data, trained, rows, visibility=None, sweeps=None,

@@ -68,6 +68,12 @@ def visibility_table(results: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def interval_cell(v: dict) -> str:
+    """One bootstrap difference (``pooled_bootstrap`` entry) as ``+d [lo, hi]``, `` *`` where the
+    interval excludes zero."""
+    return f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}"
+
+
 def _mean(values) -> float | None:
     values = [v for v in values if v is not None]
     return sum(values) / len(values) if values else None
@@ -110,7 +116,6 @@ def table_one(rows: dict, ref: str | None = None, diffs: dict | None = None, lat
                 if name == ref or v is None:
                     cells.append("-")
                 else:
-                    v = v["ap"]["0.7"]["global"]
-                    cells.append(f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}")
+                    cells.append(interval_cell(v["ap"]["0.7"]["global"]))
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
