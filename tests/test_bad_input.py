@@ -32,9 +32,9 @@ from world4v2x.models import build_model
     ("model.cdr.denoise_loss_weight=-1", "model.cdr.denoise_loss_weight"),
     ("model.cdr.unet_levels=0", "model.cdr.unet_levels"),
     ("model.comm.threshold=1.5", "model.comm.threshold"),
-    ("model.comm.sample_ratio=0", "model.comm.sample_ratio"),
-    ("model.fusion_args.windows=[0]", "model.fusion_args.windows[0]"),
-    ("model.fusion_args.dropout=.nan", "model.fusion_args.dropout"),
+    ("model.comm={type: ermvp, sample_ratio: 0}", "model.comm.sample_ratio"),
+    ("model.fusion={type: v2xvit, windows: [0]}", "model.fusion.windows[0]"),
+    ("model.fusion={type: v2xvit, dropout: .nan}", "model.fusion.dropout"),
 ])
 def test_config_numbers_are_range_checked(override, key):
     with pytest.raises(ConfigError) as err:
@@ -164,11 +164,11 @@ def test_unknown_method_names_are_clear_errors(capsys):
     from world4v2x.config import ConfigError as CE
 
     with pytest.raises(CE) as err:
-        load_config("demo", ["model.comm.method=nope"])
-    assert "model.comm.method" in str(err.value)
-    with pytest.raises(KeyError) as err2:
-        build_model(load_config("demo", ["model.fusion=nope"]))
-    assert "model.fusion 'nope'" in str(err2.value) and "v2xvit" in str(err2.value)
+        load_config("demo", ["model.comm.type=nope"])
+    assert "'model.comm.type' = 'nope' is not registered" in str(err.value) and "where2comm" in str(err.value)
+    with pytest.raises(CE) as err2:
+        load_config("demo", ["model.fusion=nope"])
+    assert "'model.fusion.type' = 'nope' is not registered" in str(err2.value) and "v2xvit" in str(err2.value)
     assert main(["-q", "demo", "--rows", "world4v2x", "nope"]) == 2
     assert "demo --rows: unknown row(s) nope" in capsys.readouterr().err
 

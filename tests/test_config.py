@@ -1,7 +1,7 @@
 import pytest
 import yaml
 
-from world4v2x.config import ConfigError, config_from_dict, config_to_dict, load_config, save_config
+from world4v2x.config import CONFIG_DIR, ConfigError, config_from_dict, config_to_dict, load_config, save_config
 
 
 def test_shipped_configs_load_and_derive_sizes():
@@ -129,3 +129,95 @@ def test_early_fusion_is_a_data_flag_and_stored_configs_are_upgraded():
         torch.save(ship, Path(tmp) / "early_old.pt")
         _, cfg, _ = load_trained(Path(tmp) / "early_old.pt", device="cpu")  # upgraded on load
     assert cfg.data.merge_clouds and cfg.model.mode == "early"
+
+
+def test_a_method_owns_its_config_section(tmp_path):
+    """``model.comm`` / ``model.fusion``: ``type`` and the module's own keys only, checked in the
+    file that writes them; another type in a derived file replaces the base's section whole."""
+    v = load_config("demo_v2xvit").model.fusion
+    assert v.type == "v2xvit" and (v.depth, v.heads, v.windows) == (1, 4, [4, 8, 16])
+    assert config_to_dict(load_config("demo_ermvp"))["model"]["comm"] == {
+        "type": "ermvp", "sample_ratio": 0.2, "cluster_ratio": 0.2, "cluster_k": 10}
+    assert load_config("tiny", ["model.fusion=attention"]).model.fusion.type == "attention"  # a name alone
+    (tmp_path / "b.yaml").write_text("base: " + str(CONFIG_DIR / "tiny.yaml") + "\n"
+                                     "model:\n  comm: {type: where2comm, threshold: 0.3}\n")
+    (tmp_path / "c.yaml").write_text("base: b.yaml\nmodel:\n  comm: {type: ermvp, cluster_k: 4}\n")
+    (tmp_path / "d.yaml").write_text("base: b.yaml\nmodel:\n  comm: {smooth_sigma: 0.0}\n")
+    c = load_config(tmp_path / "c.yaml").model.comm
+    assert c.type == "ermvp" and c.cluster_k == 4 and c.sample_ratio == 0.2 and not hasattr(c, "threshold")
+    d = load_config(tmp_path / "d.yaml").model.comm  # the same type: merged key by key
+    assert (d.type, d.threshold, d.smooth_sigma) == ("where2comm", 0.3, 0.0)
+    (tmp_path / "e.yaml").write_text("base: b.yaml\nmodel:\n  comm: {type: ermvp, threshold: 0.1}\n")
+    with pytest.raises(ConfigError, match=r"e.yaml: unknown key 'model.comm.threshold' \(model.comm.type ermvp "
+                                          r"takes: cluster_k, cluster_ratio, sample_ratio\)"):
+        load_config(tmp_path / "e.yaml")
+    with pytest.raises(ConfigError, match="'model.fusion.heads' must be an integer"):
+        load_config("tiny", ["model.fusion={type: v2xvit, heads: 2.5}"])
+    with pytest.raises(ConfigError, match="unknown key 'model.fusion.heads'"):
+        load_config("tiny", ["model.fusion.heads=8"])  # max takes no keys
+
+
+def test_stored_configs_of_the_shared_bag_layout_are_upgraded():
+    """Before each method owned its section, ``model.comm`` held every method's keys under
+    ``method`` and the fusion's sizes sat in ``model.fusion_args``: a stored config of that layout
+    (every shipped checkpoint's) becomes the module's own section with its stored values."""
+    from pathlib import Path
+
+    import torch
+
+    from world4v2x.config import upgrade_stored
+
+    old = {"model": {"comm": {"method": "ermvp", "threshold": 0.0, "smooth_sigma": 1.0, "sample_ratio": 0.1,
+                              "cluster_ratio": 0.3, "cluster_k": 7, "change_threshold": 0.2, "min_weight": 0.0},
+                     "fusion": "v2xvit", "fusion_args": {"depth": 2, "heads": 4, "dim_head": 8, "mlp_dim": 32,
+                                                          "dropout": 0.1, "windows": [4, 8], "scales": [1, 2, 4],
+                                                          "history_frames": 2}}}
+    new = upgrade_stored(old)["model"]
+    assert new["comm"] == {"type": "ermvp", "sample_ratio": 0.1, "cluster_ratio": 0.3, "cluster_k": 7}
+    assert new["fusion"] == {"type": "v2xvit", "depth": 2, "heads": 4, "dim_head": 8, "mlp_dim": 32, "dropout": 0.1,
+                             "windows": [4, 8]}
+    assert upgrade_stored({"model": {"fusion": "max", "fusion_args": {"depth": 1}}})["model"]["fusion"] == {"type": "max"}
+    for ck in sorted((Path(__file__).resolve().parents[1] / "checkpoints" / "demo").glob("*.pt")):
+        stored = torch.load(ck, map_location="cpu", weights_only=True)["config"]["model"]
+        cfg = config_from_dict(upgrade_stored(torch.load(ck, map_location="cpu", weights_only=True)["config"]))
+        if "fusion_args" in stored:  # stored in the shared-bag layout: every own key keeps its stored value
+            assert cfg.model.comm.type == stored["comm"]["method"] and cfg.model.fusion.type == stored["fusion"], ck.name
+            own = config_to_dict(cfg)["model"]
+            assert all(stored["comm"][k] == v for k, v in own["comm"].items() if k != "type"), ck.name
+            assert all(stored["fusion_args"][k] == v for k, v in own["fusion"].items() if k != "type"), ck.name
+    current = config_to_dict(cfg)
+    assert upgrade_stored(current) == current  # today's layout passes unchanged
+
+
+def _shared_bag(raw: dict) -> dict:
+    """A config dict written back in the layout before sections: the comm bag under ``method``
+    with its own keys and the fusion's name with ``fusion_args``."""
+    raw = {**raw, "model": dict(raw["model"])}
+    comm, fusion = raw["model"]["comm"], raw["model"]["fusion"]
+    raw["model"]["comm"] = {"method": comm["type"], **{k: v for k, v in comm.items() if k != "type"}}
+    raw["model"]["fusion"] = fusion["type"]
+    raw["model"]["fusion_args"] = {k: v for k, v in fusion.items() if k != "type"}
+    return raw
+
+
+def test_a_run_stored_in_the_shared_bag_layout_evaluates_and_resumes(tiny_data, tmp_path):
+    import torch
+
+    from world4v2x.engine.checkpoint import checkpoint_config, load_checkpoint
+    from world4v2x.engine.inference import load_trained
+    from world4v2x.engine.train import train
+
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "train.max_steps=3", "train.warmup_steps=1",
+                               "model.fusion={type: where2comm, scales: [1, 2]}", "model.comm={type: where2comm, threshold: 0.2}"])
+    run = tmp_path / "run"
+    train(cfg, run, progress=False, validate=False, max_steps=2)
+    ck = torch.load(run / "latest.pt", map_location="cpu", weights_only=True)
+    ck["config"] = _shared_bag(ck["config"])
+    assert "fusion_args" in ck["config"]["model"]
+    torch.save(ck, run / "latest.pt")
+    upgraded = checkpoint_config(load_checkpoint(run / "latest.pt"))
+    assert config_to_dict(upgraded) == config_to_dict(cfg)
+    model, c, _ = load_trained(run / "latest.pt", ["model.comm.threshold=0.5"], device="cpu")
+    assert c.model.comm.threshold == 0.5 and model.fusion.scales == [1, 2]
+    info = train(upgraded, run, resume=str(run), progress=False, validate=False)
+    assert info["steps"] == 3

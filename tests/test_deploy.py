@@ -225,9 +225,9 @@ def test_int8_agent_graph_is_calibrated_on_training_frames_and_runs(tiny_model, 
 
 
 def test_what_the_graphs_do_not_cover_is_refused_by_name(tiny_data, tmp_path, capsys):
-    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.comm.method=where2comm", "model.fusion=where2comm"])
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.comm.type=where2comm", "model.fusion=where2comm"])
     ck = save_checkpoint(tmp_path / "w2c.pt", model=build_model(cfg), cfg=cfg)
-    with pytest.raises(ExportError, match="model.comm.method=where2comm"):
+    with pytest.raises(ExportError, match="model.comm.type=where2comm"):
         export_onnx(ck, tmp_path / "o")
     noisy = load_config("tiny", [f"data.root={tiny_data}"])  # tiny keeps the seeded CDR start noise
     ck2 = save_checkpoint(tmp_path / "noisy.pt", model=build_model(noisy), cfg=noisy)

@@ -2,6 +2,7 @@
 runs, is deterministic, trains every parameter, and has its own mechanism checked."""
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -24,23 +25,13 @@ from world4v2x.models.fusion import FusionContext, build_fusion
 METHODS = ("late", "early", "maxfuse", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
 
 
-def _flat(d, prefix=""):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _flat(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}", v
-
-
 def method_cfg(name, root, extra=()):
     """The tiny sizes with the method's stages exactly as its shipped ``demo_<name>`` config sets them."""
     full = config_to_dict(load_config(f"demo_{name}"))
     shipped = full["model"]
     over = [f"data.root={root}", "model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false",
-            f"model.mode={shipped['mode']}", f"model.fusion={shipped['fusion']}",
-            f"data.merge_clouds={str(full['data']['merge_clouds']).lower()}"]
-    for key in ("comm", "fusion_args"):
-        over += [f"model.{key}.{k}={v}" for k, v in _flat(shipped[key])]
+            f"model.mode={shipped['mode']}", f"data.merge_clouds={str(full['data']['merge_clouds']).lower()}"]
+    over += [f"model.{key}={json.dumps(shipped[key])}" for key in ("comm", "fusion")]  # the method's sections
     return load_config("tiny", over + list(extra))
 
 
@@ -245,8 +236,7 @@ def test_cost_sends_a_static_scene_once():
 
 def test_v2xvit_delay_encoding_changes_the_output_when_only_the_delay_changes():
     torch.manual_seed(0)
-    args = load_config("demo_v2xvit").model.fusion_args
-    fusion = build_fusion("v2xvit", 16, args).eval()
+    fusion = build_fusion(load_config("demo_v2xvit").model.fusion, 16).eval()
     x = torch.randn(3, 16, 8, 16)
     valid = torch.ones(3, 1, 8, 16, dtype=torch.bool)
     rl = torch.tensor([3])
@@ -341,8 +331,6 @@ def test_new_fusion_branches_start_silent():
 
 def test_each_method_declares_its_bandwidth_setting_and_what_may_change_on_its_weights():
     """The engine asks the registered module; nothing about a method is listed in the engine."""
-    import torch.nn as nn
-
     from world4v2x.engine.inference import eval_overridable
     from world4v2x.models.comm import COMMS, bandwidth_knob, register_comm, send_keys
 
@@ -355,17 +343,50 @@ def test_each_method_declares_its_bandwidth_setting_and_what_may_change_on_its_w
     assert set(send_keys()) == {"model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
                                 "model.comm.change_threshold", "model.comm.min_weight"}
 
-    # a new method: its own module and one registration line, and the engine knows its knob
+    # a new method: its own module and one registration line. Its constructor's keys are its config
+    # section, checked like every other key, and the engine knows its knob and what may change
+    from world4v2x.config import SECTIONS, ConfigError
+
     @register_comm("test_sparse")
-    class SparseComm(nn.Module):
-        frame = "sender"
-        CONFIG_KEYS = ()
+    class SparseComm(DenseComm):
+        RANGES = {"keep_ratio": (0.0, 1.0, False)}
         SEND_KEYS = ("keep_ratio",)
         BANDWIDTH = ("keep_ratio", (0.1, 0.5))
+
+        def __init__(self, *, channels: int, som: bool, keep_ratio: float = 0.5):
+            super().__init__(channels=channels, som=som)
+            self.keep_ratio = keep_ratio
 
     try:
         assert "model.comm.keep_ratio" in eval_overridable()
         assert bandwidth_knob("test_sparse", True) == ("model.comm.keep_ratio", (0.1, 0.5))
+        cfg = load_config("tiny", ["model.comm={type: test_sparse, keep_ratio: 0.25}"])
+        assert build_model(cfg).comm.keep_ratio == 0.25 and cfg.model.comm.keep_ratio == 0.25
+        assert load_config("tiny", ["model.comm.type=test_sparse"]).model.comm.keep_ratio == 0.5  # its default
+        with pytest.raises(ConfigError, match=r"'model.comm.keep_ratio' = 0.0 is outside its range \(0.0, 1.0\]"):
+            load_config("tiny", ["model.comm={type: test_sparse, keep_ratio: 0}"])
+        with pytest.raises(ConfigError, match=r"unknown key 'model.comm.threshold' \(model.comm.type test_sparse takes: keep_ratio\)"):
+            load_config("tiny", ["model.comm={type: test_sparse, threshold: 0.1}"])
     finally:
         COMMS.pop("test_sparse")
+        SECTIONS["model.comm"].pop("test_sparse")
     assert "model.comm.keep_ratio" not in eval_overridable()
+
+
+def test_compositions_are_registered_without_weights_of_their_own():
+    """``model.mode`` names a registered composition; the config's choices are the registry's, and
+    a composition adds no parameter (single / late / early load the cooperative layout's weights)."""
+    import typing
+
+    from world4v2x.config import ModelConfig
+    from world4v2x.models import COMPOSITIONS
+
+    assert set(typing.get_args(typing.get_type_hints(ModelConfig)["mode"])) == set(COMPOSITIONS)
+    names = {}
+    for mode in COMPOSITIONS:
+        over = ["model.som.enabled=false", "model.tce.enabled=false", "model.cdr.enabled=false", f"model.mode={mode}",
+                f"data.merge_clouds={'true' if mode == 'early' else 'false'}"]
+        model = build_model(load_config("tiny", over))
+        assert type(model.composition) is COMPOSITIONS[mode]
+        names[mode] = set(model.state_dict())
+    assert all(n == names["cooperative"] for n in names.values())

@@ -194,7 +194,7 @@ def test_kept_runs_serve_visibility_sweeps_and_bandwidth_exactly(tiny_data, tmp_
                      cache=cache)
         assert cache.hits == hits + 1 and kept == plain
     # bandwidth: the checkpoint's own knob value is its evaluated configuration
-    assert c.model.comm.method == "dense" and c.model.som.enabled and c.model.comm.threshold == 0.0
+    assert c.model.comm.type == "dense" and c.model.som.enabled and c.model.comm.threshold == 0.0
     plain = bandwidth_curve({"m": ck}, tiny_data, levels={"dense": (0.0, 0.9)}, progress=False, max_frames=n // 2)
     hits = cache.hits
     assert bandwidth_curve({"m": ck}, tiny_data, levels={"dense": (0.0, 0.9)}, progress=False, max_frames=n // 2,

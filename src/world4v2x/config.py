@@ -167,36 +167,63 @@ class ComputeConfig:
     channels_last: bool = True
 
 
-@dataclass
-class CommConfig:
-    """What every non-ego agent sends (``models/comm``); each method reads only its own keys."""
+# ----------------------------------------------------------------------------------------------
+# method sections: a registered module's own part of the config
+# ----------------------------------------------------------------------------------------------
 
-    # dense: the (SOM-masked) map, or only cells with M > threshold when threshold > 0;
-    # where2comm / confidence: cells whose smoothed confidence exceeds threshold; ermvp: sampled +
-    # clustered cells; select2col: collaborator weighting/selection; cost: changed cells only
-    method: Literal["dense", "where2comm", "confidence", "ermvp", "select2col", "cost"] = "dense"
-    threshold: float = 0.0  # dense (on M), where2comm / confidence / select2col (on the confidence)
-    smooth_sigma: float = 1.0  # Gaussian smoothing of the confidence map (5x5 kernel); 0: none
-    sample_ratio: float = 0.2  # ermvp: fraction of the cells kept by the score net
-    cluster_ratio: float = 0.2  # ermvp: cluster centres per sampled cell (DPC-kNN)
-    cluster_k: int = 10  # ermvp: neighbours of the DPC-kNN density
-    change_threshold: float = 0.2  # cost: relative feature change above which a cell is re-sent
-    min_weight: float = 0.0  # select2col: collaborators whose weight (0..2) is not above it are not asked
+# the sections a registered module owns: ``type`` names the module, every other key is one of its
+# own constructor arguments (models/registry.py derives the schema from the signature)
+SECTION_KEYS = ("model.comm", "model.fusion")
+SECTIONS: dict = {key: {} for key in SECTION_KEYS}
 
 
-@dataclass
-class FusionArgs:
-    """Sizes of the learned fusion modules (``models/fusion``, ``models/baselines``); each module
-    reads only the keys it names."""
+def register_section(key: str, name: str, schema: type) -> None:
+    """Called by the model registries: ``schema`` is the dataclass of module ``name``'s section."""
+    table = SECTIONS[key]
+    if name in table:
+        raise ValueError(f"{key} type '{name}' registered twice")
+    table[name] = schema
 
-    depth: int = 1  # transformer layers (v2xvit, ermvp)
-    heads: int = 4
-    dim_head: int = 16
-    mlp_dim: int = 64
-    dropout: float = 0.0
-    windows: list[int] = field(default_factory=lambda: [4, 8, 16])  # v2xvit MSwin branches; ermvp uses the first
-    scales: list[int] = field(default_factory=lambda: [1, 2, 4])  # multi-scale attention fusion (where2comm, select2col)
-    history_frames: int = 2  # the ego's own past maps fused as extra agents (select2col, cost)
+
+def _registered(key: str) -> dict:
+    """The section schemas of ``key``; the registered modules define them, so the first config
+    that needs one imports the model package (where every method registers)."""
+    if not SECTIONS[key]:
+        from . import models  # noqa: F401  (registration)
+    return SECTIONS[key]
+
+
+def section(key: str, name: str, **values):
+    """An instance of module ``name``'s section of ``key`` (defaults for the values not given)."""
+    return _section_schema(key, {"type": name}, "config")(**values)
+
+
+def _section_schema(key: str, raw: dict, where: str, default: str | None = None) -> type:
+    name = raw.get("type", default)
+    if not isinstance(name, str):
+        raise ConfigError(f"{where}: key '{key}.type' must be the name of a registered module, got {name!r}")
+    table = _registered(key)
+    if name not in table:
+        raise ConfigError(f"{where}: key '{key}.type' = '{name}' is not registered (known: {', '.join(sorted(table))})")
+    return table[name]
+
+
+def _check_method_section(value: Any, key: str, where: str, default: str | None = None) -> dict:
+    """A section as written (a mapping with ``type`` and the module's own keys, or just the
+    module's name); a mapping without ``type`` (an override of some keys of a base file's
+    section) is checked against ``default``, the module it will merge into, or left for the
+    merged config when that is not known yet."""
+    if isinstance(value, str):
+        value = {"type": value}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: key '{key}' must be a mapping (type: <module> and its keys) or a module name, "
+                          f"got {type(value).__name__}")
+    if "type" not in value and default is None:
+        return dict(value)
+    schema = _section_schema(key, value, where, default)
+    own = {k: v for k, v in value.items() if k != "type"}
+    out = _check_section(own, schema, key, where, own=f"{key}.type {schema.type_name} takes")
+    return ({"type": value["type"]} if "type" in value else {}) | out
 
 
 @dataclass
@@ -206,9 +233,11 @@ class ModelConfig:
     # detections moved into the ego frame and merged by NMS (trained as single); early: all
     # agents' points merged in the ego frame before the encoder (the data layer merges them)
     mode: Literal["cooperative", "single", "late", "early"] = "cooperative"
-    fusion: str = "max"
-    comm: CommConfig = field(default_factory=CommConfig)
-    fusion_args: FusionArgs = field(default_factory=FusionArgs)
+    # what each non-ego agent sends (models/comm and the comparison methods): ``type`` and that
+    # module's own keys, e.g. {type: where2comm, threshold: 0.01, smooth_sigma: 1.0}
+    comm: Any = field(default_factory=lambda: section("model.comm", "dense"))
+    # how the warped maps are aggregated (models/fusion, models/baselines): ``type`` and its keys
+    fusion: Any = field(default_factory=lambda: section("model.fusion", "max"))
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     som: SOMConfig = field(default_factory=SOMConfig)
     tce: TCEConfig = field(default_factory=TCEConfig)
@@ -378,14 +407,6 @@ class Config:
         ("model.cdr.denoise_loss_weight", 0.0, None, True), ("model.head.channels", 1, None, True),
         ("model.head.min_overlap", 0.0, 1.0, False), ("model.head.min_radius", 0, None, True),
         ("model.head.top_k", 1, None, True),
-        ("model.comm.threshold", 0.0, 1.0, True), ("model.comm.smooth_sigma", 0.0, None, True),
-        ("model.comm.sample_ratio", 0.0, 1.0, False), ("model.comm.cluster_ratio", 0.0, 1.0, False),
-        ("model.comm.cluster_k", 1, None, True), ("model.comm.change_threshold", 0.0, None, True),
-        ("model.comm.min_weight", 0.0, 2.0, True), ("model.fusion_args.depth", 1, None, True),
-        ("model.fusion_args.heads", 1, None, True), ("model.fusion_args.dim_head", 1, None, True),
-        ("model.fusion_args.mlp_dim", 1, None, True), ("model.fusion_args.dropout", 0.0, 1.0, True),
-        ("model.fusion_args.windows", 1, None, True), ("model.fusion_args.scales", 1, None, True),
-        ("model.fusion_args.history_frames", 0, None, True),
         ("loss.heatmap_weight", 0.0, None, True), ("loss.offset_weight", 0.0, None, True), ("loss.z_weight", 0.0, None, True),
         ("loss.size_weight", 0.0, None, True), ("loss.rot_weight", 0.0, None, True),
         ("post.score_threshold", 0.0, 1.0, True), ("post.nms_iou", 0.0, 1.0, True), ("post.nms_pre", 1, None, True),
@@ -398,7 +419,8 @@ class Config:
     )
 
     def _check_numbers(self, where: str) -> None:
-        """Every number finite, and each of ``_RANGES`` within its range; names the key."""
+        """Every number finite, and each of ``_RANGES`` (and of each method section's own
+        ``RANGES``, models/registry.py) within its range; names the key."""
         def walk(obj, prefix):
             for f in dataclasses.fields(obj):
                 v = getattr(obj, f.name)
@@ -413,7 +435,11 @@ class Config:
             for x in (v if isinstance(v, list) else [v]):
                 if isinstance(x, float) and not math.isfinite(x):
                     raise ConfigError(f"{where}: key '{key}' must be a finite number, got {x}")
-        for key, lo, hi, lo_in in self._RANGES:
+        ranges = list(self._RANGES)
+        for key in SECTION_KEYS:
+            sec = self.model.comm if key == "model.comm" else self.model.fusion
+            ranges += [(f"{key}.{k}", *r) for k, r in type(sec).RANGES.items()]
+        for key, lo, hi, lo_in in ranges:
             v = values[key]
             for i, x in enumerate(v if isinstance(v, list) else [v]):
                 name = f"{key}[{i}]" if isinstance(v, list) else key
@@ -478,26 +504,31 @@ def _check_value(value: Any, tp: Any, key: str, where: str) -> Any:
     raise ConfigError(f"{where}: key '{key}': unsupported type {_type_name(tp)}")  # pragma: no cover
 
 
-def _check_section(raw: dict, cls: type, prefix: str, where: str) -> dict:
+def _check_section(raw: dict, cls: type, prefix: str, where: str, own: str = "known") -> dict:
     """Checks one (possibly partial) mapping against dataclass ``cls``; unknown keys are errors."""
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    names = {f.name for f in dataclasses.fields(cls)} - ({"type"} if hasattr(cls, "type_name") else set())
     out = {}
     for k, v in raw.items():
         full = f"{prefix}.{k}" if prefix else str(k)
         if k not in names:
             raise ConfigError(
-                f"{where}: unknown key '{full}' (known: {', '.join(sorted(names))})"
+                f"{where}: unknown key '{full}' ({own}: {', '.join(sorted(names)) or 'none'})"
             )
-        out[k] = _check_value(v, hints[k], full, where)
+        if full in SECTION_KEYS:
+            out[k] = _check_method_section(v, full, where)
+        else:
+            out[k] = _check_value(v, hints[k], full, where)
     return out
 
 
 def merge_dicts(base: dict, over: dict) -> dict:
-    """Recursive merge: keys of ``over`` replace those of ``base``; mappings merge."""
+    """Recursive merge: keys of ``over`` replace those of ``base``; mappings merge, except a
+    method section whose ``type`` changes: another module's section replaces the base's whole."""
     out = dict(base)
     for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        other_type = isinstance(v, dict) and "type" in v and isinstance(out.get(k), dict) and out[k].get("type") != v["type"]
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and not other_type:
             out[k] = merge_dicts(out[k], v)
         else:
             out[k] = v
@@ -509,7 +540,12 @@ def _instantiate(cls: type, raw: dict, prefix: str, where: str):
     kwargs = {}
     for f in dataclasses.fields(cls):
         full = f"{prefix}.{f.name}" if prefix else f.name
-        if f.name in raw:
+        if full in SECTION_KEYS:
+            default = f.default_factory().type_name
+            v = _check_method_section(raw.get(f.name, {}), full, where, default)
+            schema = _section_schema(full, v, where, default)
+            kwargs[f.name] = schema(**{k: x for k, x in v.items() if k != "type"})
+        elif f.name in raw:
             v = raw[f.name]
             kwargs[f.name] = _instantiate(hints[f.name], v, full, where) if dataclasses.is_dataclass(hints[f.name]) else v
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
@@ -586,12 +622,23 @@ def upgrade_stored(raw: dict) -> dict:
     one step per change of layout; a current config passes unchanged.
 
     - ``data.merge_clouds`` (the data layer's early-fusion flag) did not exist: it was implied by
-      ``model.mode: early``."""
+      ``model.mode: early``.
+    - ``model.comm`` was one bag of every method's keys with ``method`` naming the module, and
+      ``model.fusion`` a name with its sizes in the shared ``model.fusion_args``: each becomes the
+      module's own section (``type`` and the keys the module takes, their stored values)."""
     raw = dict(raw)
-    data, model = dict(raw.get("data") or {}), raw.get("model") or {}
+    data, model = dict(raw.get("data") or {}), dict(raw.get("model") or {})
     if "merge_clouds" not in data:
         data["merge_clouds"] = model.get("mode") == "early"
-    raw["data"] = data
+    comm = model.get("comm")
+    if isinstance(comm, dict) and "method" in comm:
+        fields = {f.name for f in dataclasses.fields(_section_schema("model.comm", {"type": comm["method"]}, "stored config"))}
+        model["comm"] = {"type": comm["method"]} | {k: v for k, v in comm.items() if k in fields and k != "type"}
+    if isinstance(model.get("fusion"), str) or "fusion_args" in model:
+        name, bag = model.get("fusion", "max"), model.pop("fusion_args", None) or {}
+        fields = {f.name for f in dataclasses.fields(_section_schema("model.fusion", {"type": name}, "stored config"))}
+        model["fusion"] = {"type": name} | {k: v for k, v in bag.items() if k in fields and k != "type"}
+    raw["data"], raw["model"] = data, model
     return raw
 
 

@@ -2,4 +2,4 @@
 base: opv2v_maxfuse.yaml
 name: attfuse-opv2v
 model:
-  fusion: attention
+  fusion: {type: attention}

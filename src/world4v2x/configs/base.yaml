@@ -21,7 +21,7 @@ wild:
 model:
   method: world4v2x
   mode: cooperative
-  fusion: max
+  fusion: {type: max}
   encoder:
     pfn_channels: 64
     layer_nums: [3, 5, 8]

@@ -2,5 +2,5 @@
 base: opv2v_maxfuse.yaml
 name: confidence_v2x-opv2v
 model:
-  fusion: confidence_v2x
-  comm: {method: confidence, threshold: 0.05}
+  fusion: {type: confidence_v2x}
+  comm: {type: confidence, threshold: 0.05}

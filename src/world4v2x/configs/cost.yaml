@@ -2,6 +2,5 @@
 base: opv2v_maxfuse.yaml
 name: cost-opv2v
 model:
-  fusion: cost
-  comm: {method: cost, change_threshold: 0.2}
-  fusion_args: {heads: 8, mlp_dim: 256, history_frames: 2}
+  fusion: {type: cost, heads: 8, mlp_dim: 256, history_frames: 2}
+  comm: {type: cost, change_threshold: 0.2}

@@ -2,4 +2,4 @@
 base: demo_maxfuse.yaml
 name: attfuse-demo
 model:
-  fusion: attention
+  fusion: {type: attention}

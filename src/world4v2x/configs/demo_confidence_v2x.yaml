@@ -3,5 +3,5 @@
 base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
 name: confidence-v2x-demo
 model:
-  fusion: confidence_v2x
-  comm: {method: confidence, threshold: 0.05, smooth_sigma: 1.0}
+  fusion: {type: confidence_v2x}
+  comm: {type: confidence, threshold: 0.05, smooth_sigma: 1.0}

@@ -3,6 +3,5 @@
 base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
 name: cost-demo
 model:
-  fusion: cost
-  comm: {method: cost, change_threshold: 0.2}
-  fusion_args: {heads: 4, mlp_dim: 64, history_frames: 2}
+  fusion: {type: cost, heads: 4, mlp_dim: 64, history_frames: 2}
+  comm: {type: cost, change_threshold: 0.2}

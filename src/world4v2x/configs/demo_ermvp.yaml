@@ -3,6 +3,5 @@
 base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
 name: ermvp-demo
 model:
-  fusion: ermvp
-  comm: {method: ermvp, sample_ratio: 0.2, cluster_ratio: 0.2, cluster_k: 10}
-  fusion_args: {depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4]}
+  fusion: {type: ermvp, depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4]}
+  comm: {type: ermvp, sample_ratio: 0.2, cluster_ratio: 0.2, cluster_k: 10}

@@ -4,4 +4,4 @@
 base: demo_framewise_coarse.yaml
 name: framewise-attention-demo
 model:
-  fusion: attention
+  fusion: {type: attention}

@@ -3,6 +3,5 @@
 base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
 name: select2col-demo
 model:
-  fusion: select2col
-  comm: {method: select2col, threshold: 0.01, min_weight: 0.0}
-  fusion_args: {history_frames: 2}
+  fusion: {type: select2col, history_frames: 2}
+  comm: {type: select2col, threshold: 0.01, min_weight: 0.0}

@@ -4,5 +4,4 @@
 base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
 name: v2xvit-demo
 model:
-  fusion: v2xvit
-  fusion_args: {depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4, 8, 16]}
+  fusion: {type: v2xvit, depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4, 8, 16]}

@@ -5,4 +5,4 @@
 base: demo_coarse.yaml
 name: world4v2x-attention-demo
 model:
-  fusion: attention
+  fusion: {type: attention}

@@ -3,5 +3,5 @@
 base: demo_maxfuse.yaml
 name: where2comm-demo
 model:
-  fusion: where2comm
-  comm: {method: where2comm, threshold: 0.01, smooth_sigma: 1.0}
+  fusion: {type: where2comm}
+  comm: {type: where2comm, threshold: 0.01, smooth_sigma: 1.0}

@@ -2,6 +2,5 @@
 base: opv2v_maxfuse.yaml
 name: ermvp-opv2v
 model:
-  fusion: ermvp
-  comm: {method: ermvp, sample_ratio: 0.2, cluster_ratio: 0.2, cluster_k: 10}
-  fusion_args: {depth: 3, heads: 8, dim_head: 32, mlp_dim: 256, dropout: 0.1, windows: [4]}
+  fusion: {type: ermvp, depth: 3, heads: 8, dim_head: 32, mlp_dim: 256, dropout: 0.1, windows: [4]}
+  comm: {type: ermvp, sample_ratio: 0.2, cluster_ratio: 0.2, cluster_k: 10}

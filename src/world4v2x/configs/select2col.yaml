@@ -2,6 +2,5 @@
 base: opv2v_maxfuse.yaml
 name: select2col-opv2v
 model:
-  fusion: select2col
-  comm: {method: select2col, threshold: 0.01, min_weight: 0.0}
-  fusion_args: {history_frames: 2}
+  fusion: {type: select2col, history_frames: 2}
+  comm: {type: select2col, threshold: 0.01, min_weight: 0.0}

@@ -2,5 +2,4 @@
 base: opv2v_maxfuse.yaml
 name: v2xvit-opv2v
 model:
-  fusion: v2xvit
-  fusion_args: {depth: 3, heads: 8, dim_head: 32, mlp_dim: 256, dropout: 0.3, windows: [4, 8, 16]}
+  fusion: {type: v2xvit, depth: 3, heads: 8, dim_head: 32, mlp_dim: 256, dropout: 0.3, windows: [4, 8, 16]}

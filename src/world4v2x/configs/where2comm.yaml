@@ -2,5 +2,5 @@
 base: opv2v_maxfuse.yaml
 name: where2comm-opv2v
 model:
-  fusion: where2comm
-  comm: {method: where2comm, threshold: 0.01, smooth_sigma: 1.0}
+  fusion: {type: where2comm}
+  comm: {type: where2comm, threshold: 0.01, smooth_sigma: 1.0}

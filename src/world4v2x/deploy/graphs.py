@@ -43,10 +43,10 @@ def check_exportable(model, cfg) -> None:
     covered = "World4V2X and its ablations (dense communication, a fusion without context, any of SOM/TCE/CDR), single and early"
     if m.mode not in ("cooperative", "single", "early"):
         raise ExportError(f"model.mode={m.mode}: the ONNX export covers {covered}")
-    if m.comm.method != "dense":
-        raise ExportError(f"model.comm.method={m.comm.method}: the ONNX export covers {covered}")
+    if m.comm.type != "dense":
+        raise ExportError(f"model.comm.type={m.comm.type}: the ONNX export covers {covered}")
     if getattr(model.fusion, "uses_context", False) or model.history_frames > 0:
-        raise ExportError(f"model.fusion={m.fusion}: it reads delays, history or side maps; the ONNX export covers {covered}")
+        raise ExportError(f"model.fusion.type={m.fusion.type}: it reads delays, history or side maps; the ONNX export covers {covered}")
     if m.cdr.enabled and m.cdr.inference_noise:
         raise ExportError("model.cdr.inference_noise=true: the seeded start noise is not part of the exported graph; "
                           "export with model.cdr.inference_noise=false (the shipped setting)")

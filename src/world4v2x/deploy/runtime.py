@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.world_model import ModelOutput, ego_only
+from ..models.outputs import ModelOutput
 from .graphs import ExportError, zero_memory
 from .onnx_export import default_dir, export_onnx, matches, read_manifest, require_onnx
 
@@ -136,8 +136,7 @@ class OnnxRuntimeModel:
     def step(self, batch) -> ModelOutput:
         if batch.batch_size != 1:
             raise ValueError(f"the ONNX Runtime backend streams one sample per step, got a batch of {batch.batch_size}")
-        if self.model.single:
-            batch = ego_only(batch)
+        batch = self.model.composition.agents(batch)
         batch = batch.to("cpu")
         n = int(batch.record_len[0])
         xs, ms, agent_ms = [], [], []
@@ -167,7 +166,7 @@ class OnnxRuntimeModel:
         is_ego = torch.zeros(n, dtype=torch.bool)
         is_ego[0] = True
         per_row = self.model.comm(torch.from_numpy(x), torch.from_numpy(m), is_ego, None).messages
-        messages = self.model._messages(batch, per_row)
+        messages = self.model.composition.messages(batch, per_row)
         return ModelOutput({}, None, None, None, None, messages, None, None, [(boxes, scores)])
 
     def decode(self, out: ModelOutput) -> list:

@@ -3,7 +3,7 @@
 Each model is evaluated in the async setting at several levels of its own knob, which changes
 what is sent, not the weights (an evaluation override, like Where2comm's threshold at test time):
 
-- World4V2X (``model.comm.method: dense`` with SOM): send only the cells whose observability M
+- World4V2X (``model.comm.type: dense`` with SOM): send only the cells whose observability M
   exceeds ``model.comm.threshold`` (0 = the dense map);
 - Where2comm / Confidence-V2X: the confidence threshold ``model.comm.threshold``;
 - ERMVP: the fraction of cells the score net keeps, ``model.comm.sample_ratio``.
@@ -25,7 +25,7 @@ def knob(cfg) -> tuple | None:
 
     if cfg.model.mode != "cooperative":
         return None
-    return bandwidth_knob(cfg.model.comm.method, cfg.model.som.enabled)
+    return bandwidth_knob(cfg.model.comm.type, cfg.model.som.enabled)
 
 
 def _with_knob() -> list[str]:
@@ -49,7 +49,7 @@ def bandwidth_curve(checkpoints: dict, data, split: str = "test", max_frames: in
         if knob(cfg) is None:
             continue
         key, lv = knob(cfg)
-        lv = (levels or {}).get(cfg.model.comm.method, lv)
+        lv = (levels or {}).get(cfg.model.comm.type, lv)
         pts = []
         for level in lv:
             model, c, _ = load_trained(ck, [f"{key}={level}"], str(data))
@@ -103,7 +103,7 @@ def run_bandwidth_cli(checkpoints: list, data, split: str = "test", out=None, pr
     res = bandwidth_curve(named, data, split, max_frames=max_frames, progress=progress)
     if not res:
         raise ValueError(f"bandwidth: none of {', '.join(named)} has a bandwidth setting "
-                         f"(model.comm.method one of {', '.join(_with_knob())}; World4V2X's needs SOM)")
+                         f"(model.comm.type one of {', '.join(_with_knob())}; World4V2X's needs SOM)")
     out.mkdir(parents=True, exist_ok=True)
     write_json({"split": split, "setting": "async", "results": res}, out / "bandwidth.json")
     table = bandwidth_table(res)

@@ -295,8 +295,8 @@ def describe_model(model, cfg: Config, source: str, backend: str = "torch") -> d
     """The results file's ``model`` section: the row, its stages, parameters, where it came
     from and what ran it (``torch``, ``onnxruntime`` or ``onnxruntime-int8``)."""
     net = model.module if hasattr(model, "module") else model
-    return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion,
-            "comm": cfg.model.comm.method,
+    return {"name": cfg.name, "method": cfg.model.method, "mode": cfg.model.mode, "fusion": cfg.model.fusion.type,
+            "comm": cfg.model.comm.type,
             "som": cfg.model.som.enabled, "tce": cfg.model.tce.enabled, "cdr": cfg.model.cdr.enabled,
             "cdr_steps": cfg.model.cdr.steps, "bev_cell_m": [float(c) for c in cfg.bev_cell], "params": int(sum(p.numel() for p in net.parameters())), "source": str(source),
             "backend": backend}

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from ..config import Config
 from . import baselines  # noqa: F401  (registers the baseline stages)
-from .world_model import ModelOutput, World4V2X, WorldState, ego_only
+from .compositions import COMPOSITIONS, ego_only
+from .outputs import ModelOutput, WorldState
+from .world_model import World4V2X
 
 MODELS = {"world4v2x": World4V2X}
 
@@ -17,4 +19,4 @@ def build_model(cfg: Config):
     return MODELS[name](cfg)
 
 
-__all__ = ["MODELS", "ModelOutput", "World4V2X", "WorldState", "build_model", "ego_only"]
+__all__ = ["COMPOSITIONS", "MODELS", "ModelOutput", "World4V2X", "WorldState", "build_model", "ego_only"]

@@ -5,7 +5,7 @@ ego frame -> validity-aware aggregation (X^, M^, U^) -> TCE memory (ego-motion-w
 deterministic diffusion -> CenterPoint head. ``som``, ``tce`` and ``cdr`` switch their stage off;
 with all three off this is the frame-wise max-fusion baseline. The comparison methods of
 ``models/baselines`` are the same composition with another registered communication module
-(``model.comm.method``) and fusion module (``model.fusion``); ``mode: single`` uses the ego's own
+(``model.comm``) and fusion module (``model.fusion``), each a section ``{type: name, ...}``; ``mode: single`` uses the ego's own
 map only, ``mode: late`` fuses every agent's own detections by NMS in the ego frame (trained as
 single), ``mode: early`` gets one merged point cloud per sample from the data layer.
 """
@@ -14,22 +14,22 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
 
 from ..config import Config
-from ..geometry.boxes import transform_boxes_torch
 from ..geometry.warp import warp_bev, warp_with_validity
-from ..interfaces import CoopBatch, Message, split_by_agent
+from ..interfaces import CoopBatch, split_by_agent
 from ..precision import autocast, full_precision, use_bf16, use_channels_last
 from .comm import CommContext, build_comm
+from .compositions import build_composition, ego_rows
 from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
 from .heads import BEVGrid, CenterPointHead
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
+from .outputs import ModelOutput, WorldState
 from .refine import DDIMScheduler, build_denoiser
 
 
@@ -61,54 +61,12 @@ class StageTimer:
         return False
 
 
-@dataclass
-class WorldState:
-    """Recurrent state carried between frames, in the ego frame of the last frame.
-
-    hidden: per ConvGRU layer (B, Ch, H, W) (TCE); recon: F(t-1) (B, D, H, W) (TCE); keys:
-    (scenario, ego) per sample, to reset when either changes; history: the ego's own maps of the
-    previous frames, newest first, (B, D, H, W) each, with history_valid (B, K) (fusions with
-    ``history_frames``); memory: per sample, agent id -> (D, H, W) the last map received from it
-    (stateful communication, e.g. CoST).
-    """
-
-    hidden: list
-    recon: torch.Tensor | None
-    keys: list = field(default_factory=list)
-    history: list = field(default_factory=list)
-    history_valid: torch.Tensor | None = None
-    memory: list | None = None
-
-    def detach(self) -> "WorldState":
-        return WorldState([h.detach() for h in self.hidden], None if self.recon is None else self.recon.detach(),
-                          list(self.keys), [h.detach() for h in self.history], self.history_valid,
-                          None if self.memory is None else [{k: v.detach() for k, v in d.items()} for d in self.memory])
-
-
-@dataclass
-class ModelOutput:
-    """Raw head maps plus what evaluation and the figures need (all in the ego frame)."""
-
-    maps: dict
-    x_hat: torch.Tensor  # (B, D, H, W) aggregated map
-    m_hat: torch.Tensor  # (B, 1, H, W) aggregated observability
-    belief: torch.Tensor | None  # (B, Ch, H, W) temporal belief h (None without TCE)
-    recon: torch.Tensor  # (B, D, H, W) what the head saw: F(t) (or X^ without CDR)
-    messages: list  # per sample: the Message of every non-ego agent (eval.comm counts the bytes)
-    state: WorldState | None  # None for models without memory
-    # training only, with model.cdr.denoise_loss_weight > 0: the denoising loss of this frame
-    denoise_loss: torch.Tensor | None = None
-    # late fusion only: per sample (boxes (K, 7), scores (K,)) of all agents in the ego frame,
-    # before NMS; evaluation post-processes these instead of decoding ``maps``
-    boxes: list | None = None
-
-
 class World4V2X(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         m, d = cfg.model, cfg.data
         self.mode = m.mode
-        self.single = m.mode == "single"
+        self.composition = build_composition(m.mode)  # which agents enter the stages, what they send
         self.top_k = m.head.top_k
         self.late_score_threshold = cfg.post.score_threshold  # late fusion sends boxes above it
         r = d.lidar_range
@@ -127,7 +85,7 @@ class World4V2X(nn.Module):
         self.channels = ch
         self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size, enabled=m.som.enabled)
         self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
-        self.fusion = build_fusion(m.fusion, ch, m.fusion_args)
+        self.fusion = build_fusion(m.fusion, ch)
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
@@ -183,8 +141,8 @@ class World4V2X(nn.Module):
         dev = batch.pillars.device
         bf16 = use_bf16(self.precision, dev)
         with autocast(bf16, dev):
-            if self.mode == "late" and not self.training:
-                return self._late(batch, bf16)
+            if self.composition.own_inference and not self.training:
+                return self.composition.infer(self, batch)
             return self._forward(batch, state, bf16, lambda: full_precision(dev))
 
     @property
@@ -193,8 +151,7 @@ class World4V2X(nn.Module):
         return self.tce is not None or self.history_frames > 0 or getattr(self.comm, "stateful", False)
 
     def _forward(self, batch: CoopBatch, state: WorldState | None, bf16: bool, fp32) -> ModelOutput:
-        if self.single or self.mode == "late":  # late fusion trains the single-agent detector
-            batch = ego_only(batch)
+        batch = self.composition.agents(batch)
         rows = int(batch.record_len.sum())
         # 1. PointPillars, every agent in its own frame: X_j (sum N, D, H, W)
         with self.timer("encoder"):
@@ -206,7 +163,7 @@ class World4V2X(nn.Module):
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
         with self.timer("som"):
             x, m, _ = self.som(x)
-        own = x[self._ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
+        own = x[ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
             xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32)
@@ -228,7 +185,7 @@ class World4V2X(nn.Module):
             carried = self.fed_back(x_hat, f) if self.tce is not None else None
             new_state = WorldState(hidden, carried, state.keys, hist, hvalid,
                                    comm.memory if comm.memory is not None else state.memory)
-        return ModelOutput(maps, x_hat, m_hat, belief, f, self._messages(batch, comm.messages), new_state, denoise_loss)
+        return ModelOutput(maps, x_hat, m_hat, belief, f, self.composition.messages(batch, comm.messages), new_state, denoise_loss)
 
     def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),
@@ -271,10 +228,6 @@ class World4V2X(nn.Module):
         return x_hat, m_hat, belief, hidden, f, maps, denoise_loss
 
     # ------------------------------------------------------------------------------------------
-    @staticmethod
-    def _ego_rows(batch: CoopBatch) -> torch.Tensor:
-        return (torch.cumsum(batch.record_len, 0) - batch.record_len).to(batch.pillars.device)
-
     def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch, state: WorldState | None = None, fp32=None):
         """What every non-ego agent sends (``self.comm``), warped into its ego's frame.
 
@@ -283,9 +236,9 @@ class World4V2X(nn.Module):
         per-agent ``aux`` maps are warped with x."""
         fp32 = fp32 or (lambda: full_precision(x.device))
         rows = x.shape[0]
-        ego_rows = self._ego_rows(batch)
+        egos = ego_rows(batch)
         is_ego = torch.zeros(rows, dtype=torch.bool, device=x.device)
-        is_ego[ego_rows] = True
+        is_ego[egos] = True
         ctx = CommContext(confidence=self.head.heatmap, batch=batch)
         res = None
         if self.comm.frame == "sender":
@@ -420,48 +373,6 @@ class World4V2X(nn.Module):
             f0 = f0 * scale
         return f0, loss
 
-    def _messages(self, batch: CoopBatch, per_row: list) -> list:
-        """Per stacked row messages -> per sample the list of what its non-ego agents sent
-        (early fusion: the raw points, 4 fp32 values each)."""
-        if self.mode == "early":
-            return [[Message("points", 4 * int(p), 4)] if int(p) else [] for p in batch.points_sent.tolist()]
-        if self.single:
-            return [[] for _ in range(batch.batch_size)]
-        out, row = [], 0
-        for n in batch.record_len.tolist():
-            out.append([msg for msg in per_row[row:row + n] if msg is not None])
-            row += n
-        return out
-
-    def _late(self, batch: CoopBatch, bf16: bool) -> ModelOutput:
-        """Late fusion at inference: every agent runs the single-agent detector on its own map;
-        the boxes above the score threshold (what it sends: 7 box values + 1 score, fp32) are
-        moved into the ego frame with the transmitted pose and merged with the ego's; evaluation
-        then runs the one NMS across agents."""
-        rows = int(batch.record_len.sum())
-        x = self.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
-                         channels_last=use_channels_last(self.channels_last, self.precision, batch.pillars.device)).float()
-        x, m, _ = self.som(x)
-        maps = {k: v.float() for k, v in self.head(x).items()}
-        dets = self.head.decode(maps, self.grid)
-        starts = self._ego_rows(batch).tolist()
-        boxes, messages = [], []
-        for b, (s, n) in enumerate(zip(starts, batch.record_len.tolist())):
-            bs, ss, msgs = [], [], []
-            for j in range(n):
-                bx, sc = dets[s + j]
-                if j > 0:
-                    keep = sc >= self.late_score_threshold
-                    bx, sc = transform_boxes_torch(bx[keep], batch.pairwise_t[b, j, 0].to(bx.dtype)), sc[keep]
-                    msgs.append(Message("boxes", 8 * len(sc), 4))
-                bs.append(bx)
-                ss.append(sc)
-            boxes.append((torch.cat(bs), torch.cat(ss)))
-            messages.append(msgs)
-        ego = {k: v[starts] for k, v in maps.items()}
-        x0 = x[starts]
-        return ModelOutput(ego, x0, m[starts], None, x0, messages, None, None, boxes)
-
     # -- streaming interface ----------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the world memory (call at a scene start; also automatic on scenario/ego change)."""
@@ -473,22 +384,3 @@ class World4V2X(nn.Module):
         out = self(batch, self._state)
         self._state = out.state
         return out
-
-
-def ego_only(batch: CoopBatch) -> CoopBatch:
-    """Keeps each sample's ego (agent 0) only: the single-agent (no communication) mode."""
-    starts = torch.cumsum(batch.record_len, 0) - batch.record_len
-    row_of = torch.full((int(batch.record_len.sum()),), -1, dtype=torch.long, device=batch.record_len.device)
-    row_of[starts] = torch.arange(len(starts), device=row_of.device)
-    new_row = row_of[batch.pillar_coords[:, 0]]
-    keep = new_row >= 0
-    coords = batch.pillar_coords[keep].clone()
-    coords[:, 0] = new_row[keep]
-    kw = dict(batch.__dict__)
-    kw.update(pillars=batch.pillars[keep], pillar_coords=coords, pillar_counts=batch.pillar_counts[keep],
-              record_len=torch.ones_like(batch.record_len), pairwise_t=batch.pairwise_t[:, :1, :1],
-              agent_mask=batch.agent_mask[:, :1], delay=batch.delay[:, :1], is_rsu=batch.is_rsu[:, :1],
-              speed=batch.speed[:, :1] if batch.speed is not None else None,
-              agent_ids=[ids[:1] for ids in batch.agent_ids])
-    return CoopBatch(**kw)
-

@@ -1,4 +1,4 @@
-"""AttFuse (OPV2V's attentive fusion) as a registered fusion module: config `model.fusion: attention`."""
+"""AttFuse (OPV2V's attentive fusion) as a registered fusion module: config `model.fusion: {type: attention}`."""
 
 from __future__ import annotations
 

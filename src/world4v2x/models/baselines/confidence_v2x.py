@@ -3,10 +3,10 @@
 No code and no paper text were available (BASELINES.md sec. 9: "communication-efficiency paper
 (sparse feature gating)"). What is built is the mechanism that description names, a design
 guess, labelled so wherever the row appears:
-- communication (``model.comm.method: confidence``, sender frame): each non-ego agent sends the
+- communication (``model.comm.type: confidence``, sender frame): each non-ego agent sends the
   cells whose confidence (sigmoid of its own detection heatmap, Gaussian-smoothed) exceeds
   ``threshold`` -- the features and the confidence value of each sent cell, plus an occupancy map;
-- fusion (``model.fusion: confidence_v2x``): an information gate per agent and cell,
+- fusion (``model.fusion.type: confidence_v2x``): an information gate per agent and cell,
   g_j = sigmoid(conv3x3([X_ego, X_j, C_j])), and F = X_ego + W * sum_j g_j X_j (1x1 conv W).
 """
 

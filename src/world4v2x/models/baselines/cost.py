@@ -2,13 +2,13 @@
 
 What its abstract names, built in this framework (BASELINES.md sec. 8):
 - "each static object yields a single observation in the spatio-temporal space, and thus only
-  requires transmission once" -> communication ``model.comm.method: cost`` (ego frame): the ego
+  requires transmission once" -> communication ``model.comm.type: cost`` (ego frame): the ego
   keeps, per collaborator, the last map it received (ego-motion warped, like every memory here);
   a collaborator sends only the cells whose feature changed relative to that copy by more than
   ``change_threshold`` (||x - x_prev|| / (||x|| + ||x_prev||) per cell), the ego reuses its copy
   for the others. A new collaborator's first message is every non-zero cell.
 - "observations from different agents and different times aggregated into one spatio-temporal
-  space in a single step" -> fusion ``model.fusion: cost``: per cell, one attention of the ego's
+  space in a single step" -> fusion ``model.fusion.type: cost``: per cell, one attention of the ego's
   current feature over the tokens of every agent now AND the ego's own maps of the last
   ``history_frames`` frames, each token tagged with a learned embedding of its age (delay or
   history step) and its source (ego / vehicle / RSU); pre-norm, residual, FFN.
@@ -32,7 +32,7 @@ MAX_AGE = 16
 class CoSTComm(nn.Module):
     frame = "ego"
     stateful = True
-    CONFIG_KEYS = ("change_threshold",)
+    RANGES = {"change_threshold": (0.0, None, True)}
     SEND_KEYS = ("change_threshold",)
 
     def __init__(self, *, channels: int, som: bool, change_threshold: float = 0.2):
@@ -69,7 +69,8 @@ class CoSTComm(nn.Module):
 @register_fusion("cost")
 class SpatioTemporalFusion(nn.Module):
     uses_context = True
-    CONFIG_KEYS = ("heads", "mlp_dim", "dropout", "history_frames")
+    RANGES = {"heads": (1, None, True), "mlp_dim": (1, None, True), "dropout": (0.0, 1.0, True),
+              "history_frames": (0, None, True)}
 
     def __init__(self, *, channels: int, heads: int = 4, mlp_dim: int = 64, dropout: float = 0.0, history_frames: int = 2):
         super().__init__()

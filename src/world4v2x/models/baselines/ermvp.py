@@ -1,6 +1,6 @@
 """ERMVP (CVPR 2024): feature sampling and clustering to cut what is sent, window-attention fusion.
 
-Communication (``model.comm.method: ermvp``, sender frame). FMS, as the paper describes it -- the
+Communication (``model.comm.type: ermvp``, sender frame). FMS, as the paper describes it -- the
 released code builds the sparse map and then fuses the dense features (BASELINES.md sec. 7); here
 the sparse map is what is sent and what the ego fuses:
 1. a score net (1x1 conv, ReLU, 1x1 conv, sigmoid) rates every cell; the top ``sample_ratio`` of
@@ -11,7 +11,7 @@ the sparse map is what is sent and what the ego fuses:
    cluster means;
 3. the agent sends the cluster means, the kept cells' occupancy map and each kept cell's
    cluster index; the ego scatters the cluster mean back to every kept cell.
-Fusion (``model.fusion: ermvp``): blocks of local window attention over the tokens of all agents
+Fusion (``model.fusion.type: ermvp``): blocks of local window attention over the tokens of all agents
 in a w x w window (learned relative-position bias over the window offsets, plus a bias per
 agent pair (ego/other)), then a global branch (window summaries attend to each other, the result
 added back to every cell of the window), each with an FFN, pre-norm and residual; the output is
@@ -53,7 +53,7 @@ def dpc_knn(tokens: torch.Tensor, n_centres: int, k: int) -> torch.Tensor:
 @register_comm("ermvp")
 class ERMVPComm(nn.Module):
     frame = "sender"
-    CONFIG_KEYS = ("sample_ratio", "cluster_ratio", "cluster_k")
+    RANGES = {"sample_ratio": (0.0, 1.0, False), "cluster_ratio": (0.0, 1.0, False), "cluster_k": (1, None, True)}
     SEND_KEYS = ("sample_ratio", "cluster_ratio")
     BANDWIDTH = ("sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5))
 
@@ -185,10 +185,11 @@ class GlobalWindowAttention(nn.Module):
 
 @register_fusion("ermvp")
 class ERMVPFusion(nn.Module):
-    CONFIG_KEYS = ("depth", "heads", "dim_head", "mlp_dim", "dropout", "windows")
+    RANGES = {"depth": (1, None, True), "heads": (1, None, True), "dim_head": (1, None, True), "mlp_dim": (1, None, True),
+              "dropout": (0.0, 1.0, True), "windows": (1, None, True)}
 
     def __init__(self, *, channels: int, depth: int = 1, heads: int = 4, dim_head: int = 16, mlp_dim: int = 64,
-                 dropout: float = 0.0, windows=(4,)):
+                 dropout: float = 0.0, windows: list[int] = (4,)):
         super().__init__()
         win = int(windows[0])
         self.blocks = nn.ModuleList()

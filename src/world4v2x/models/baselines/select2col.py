@@ -1,7 +1,7 @@
 """Select2Col (IEEE TVT 2024): collaborator selection by semantic overlap and delay, the ego's own
 history as extra agents, hierarchical attention fusion (HPHA).
 
-Communication (``model.comm.method: select2col``, ego frame, after the warp):
+Communication (``model.comm.type: select2col``, ego frame, after the warp):
 - every agent's sparse confidence map (Where2comm's: heatmap sigmoid, Gaussian k5, threshold
   ``threshold`` at inference, random top-K in training) is shared first (1 bit per cell);
 - the overlap with the ego's, s_j = mean(mask_j * mask_ego) / (dt_j + 0.1) with dt_j the delay in
@@ -11,7 +11,7 @@ Communication (``model.comm.method: select2col``, ego frame, after the warp):
   its confidence map); the others send their dense map, which the ego multiplies by w_j.
   (The released code computes the masks only for the weights and never drops an agent: with
   ``min_weight: 0`` that is what runs here too.)
-Fusion (``model.fusion: select2col``): the weighted current maps are fused by the multi-scale
+Fusion (``model.fusion.type: select2col``): the weighted current maps are fused by the multi-scale
 per-cell attention; the ego's own maps of the last ``history_frames`` frames (ego-motion warped)
 join as extra inputs, concatenated with the fused map, reweighted per channel by a CBAM-style
 channel attention (shared MLP on average- and max-pooled channels) and merged by a 1x1 conv.
@@ -31,7 +31,7 @@ from .where2comm import MultiScaleAttentionFusion, identity_merge
 @register_comm("select2col")
 class Select2ColComm(nn.Module):
     frame = "ego"
-    CONFIG_KEYS = ("threshold", "smooth_sigma", "min_weight")
+    RANGES = {"threshold": (0.0, 1.0, True), "smooth_sigma": (0.0, None, True), "min_weight": (0.0, 2.0, True)}
     SEND_KEYS = ("threshold", "min_weight")
     BANDWIDTH = None
 
@@ -89,9 +89,9 @@ class ChannelAttention(nn.Module):
 @register_fusion("select2col")
 class Select2ColFusion(nn.Module):
     uses_context = True
-    CONFIG_KEYS = ("scales", "history_frames")
+    RANGES = {"scales": (1, None, True), "history_frames": (0, None, True)}
 
-    def __init__(self, *, channels: int, scales=(1, 2, 4), history_frames: int = 2):
+    def __init__(self, *, channels: int, scales: list[int] = (1, 2, 4), history_frames: int = 2):
         super().__init__()
         self.history_frames = int(history_frames)
         self.current = MultiScaleAttentionFusion(channels=channels, scales=scales)

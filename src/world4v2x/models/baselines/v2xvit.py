@@ -1,4 +1,4 @@
-"""V2X-ViT (ECCV 2022) as a registered fusion module (``model.fusion: v2xvit``).
+"""V2X-ViT (ECCV 2022) as a registered fusion module (``model.fusion.type: v2xvit``).
 
 Per agent map (already in the ego frame: our V2X warp with the transmitted delayed pose plays
 the role of the spatial-temporal correction module STCM, which in the release warps delayed maps
@@ -14,7 +14,7 @@ from the delayed to the current ego pose):
    parallel branches of the ``windows`` sizes with a relative-position bias per branch, fused
    by split attention) + FFN, each pre-norm and residual;
 4. the ego's slice is the fused map.
-Sizes come from ``model.fusion_args`` (the release: 3 layers, 8 heads x 32, windows 4/8/16, FFN
+Sizes come from its section ``model.fusion`` (the release: 3 layers, 8 heads x 32, windows 4/8/16, FFN
 256, dropout 0.3; the demo uses 1 layer, 4 x 16). The last layer computes the ego's
 queries only (the other agents' outputs of that layer would be discarded)..
 """
@@ -137,10 +137,11 @@ class PyramidWindowAttention(nn.Module):
 @register_fusion("v2xvit")
 class V2XViTFusion(nn.Module):
     uses_context = True
-    CONFIG_KEYS = ("depth", "heads", "dim_head", "mlp_dim", "dropout", "windows")
+    RANGES = {"depth": (1, None, True), "heads": (1, None, True), "dim_head": (1, None, True), "mlp_dim": (1, None, True),
+              "dropout": (0.0, 1.0, True), "windows": (1, None, True)}
 
     def __init__(self, *, channels: int, depth: int = 1, heads: int = 4, dim_head: int = 16, mlp_dim: int = 64,
-                 dropout: float = 0.0, windows=(4, 8, 16)):
+                 dropout: float = 0.0, windows: list[int] = (4, 8, 16)):
         super().__init__()
         self.prior = nn.Linear(channels + 3, channels)
         self.register_buffer("rte_table", sinusoid_table(100, channels), persistent=False)

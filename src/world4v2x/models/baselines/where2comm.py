@@ -1,12 +1,12 @@
 """Where2comm (NeurIPS 2022): spatial-confidence-aware communication + multi-scale attention fusion.
 
-Communication (``model.comm.method: where2comm``, sender frame): the confidence map is the
+Communication (``model.comm.type: where2comm``, sender frame): the confidence map is the
 detection heatmap of each agent's own map (the single-agent head, shared with the fused head as
 in OpenCOOD's port), sigmoid, Gaussian-smoothed (k5, sigma ``smooth_sigma``); a non-ego agent sends
 only the cells above ``threshold`` (inference) or a random top-K of them (training, the
 released code's proxy). Bytes = selected cells x C fp32 + a 1-bit occupancy map.
-Fusion (``model.fusion: where2comm``): AttFuse's per-cell attention at several scales of the
-warped maps (average-pooled by ``fusion_args.scales``), upsampled and merged by a 1x1 conv. The
+Fusion (``model.fusion.type: where2comm``): AttFuse's per-cell attention at several scales of the
+warped maps (average-pooled by ``model.fusion.scales``), upsampled and merged by a 1x1 conv. The
 released code fuses at the backbone's three levels; here the levels are poolings of the one
 shared encoder output, so that every row of Table 1 has the same encoder.
 """
@@ -39,9 +39,9 @@ def identity_merge(conv: nn.Conv2d, channels: int) -> None:
 
 @register_fusion("where2comm")
 class MultiScaleAttentionFusion(nn.Module):
-    CONFIG_KEYS = ("scales",)
+    RANGES = {"scales": (1, None, True)}
 
-    def __init__(self, *, channels: int, scales=(1, 2, 4)):
+    def __init__(self, *, channels: int, scales: list[int] = (1, 2, 4)):
         super().__init__()
         self.scales = [int(s) for s in scales]
         self.scale = channels**-0.5

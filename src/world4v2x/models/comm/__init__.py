@@ -6,8 +6,9 @@
 can compute); ``frame = "ego"`` runs after it, in the ego frame, and also gets the validity of
 the warped maps (``ctx.valid``) and a receiver memory (``ctx.memory``). The ego's own map is
 never changed. Each module reports the ``Message`` of every non-ego row; evaluation counts them.
-Register with ``@register_comm("name")``; a module reads only the ``model.comm`` keys it lists in
-``CONFIG_KEYS``. A module also declares what may change on trained weights: ``SEND_KEYS``, the
+Register with ``@register_comm("name")``; the module's keyword-only constructor arguments are its
+config section ``model.comm: {type: name, ...}`` (``models/registry.py``), ``RANGES`` their value
+checks. A module also declares what may change on trained weights: ``SEND_KEYS``, the
 keys that change only what is sent (an evaluation may override them), and ``BANDWIDTH``, its
 bandwidth setting as (key, levels of the AP-against-bandwidth curve) or None; ``stateful`` when
 the receiver keeps state from frame to frame (the training burn-in then applies).
@@ -23,7 +24,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ...interfaces import CoopBatch, Message, feature_message
-from ..registry import registrar
+from ..registry import config_values, registrar
 
 COMMS: dict = {}
 
@@ -47,16 +48,15 @@ def bandwidth_knob(method: str, som: bool) -> tuple | None:
     return f"model.comm.{knob[0]}", tuple(knob[1])
 
 
-register_comm = registrar(COMMS, "communication")
+register_comm = registrar(COMMS, "communication", "model.comm")
 
 
-def build_comm(cfg, *, channels: int, som: bool) -> nn.Module:
-    """``cfg`` is ``model.comm``; the module gets the keys it names, plus ``channels`` and ``som``."""
-    if cfg.method not in COMMS:
-        raise KeyError(f"model.comm.method '{cfg.method}' is not registered (known: {', '.join(sorted(COMMS))})")
-    cls = COMMS[cfg.method]
-    kw = {k: getattr(cfg, k) for k in cls.CONFIG_KEYS}
-    return cls(channels=channels, som=som, **kw)
+def build_comm(section, *, channels: int, som: bool) -> nn.Module:
+    """``section`` is ``model.comm``: the module named by its ``type`` gets its keys, plus
+    ``channels`` and ``som``."""
+    if section.type not in COMMS:
+        raise KeyError(f"model.comm.type '{section.type}' is not registered (known: {', '.join(sorted(COMMS))})")
+    return COMMS[section.type](channels=channels, som=som, **config_values(section))
 
 
 @dataclass
@@ -132,7 +132,7 @@ class ConfidenceSelectComm(nn.Module):
     not sent when it travels with the features) and the selection."""
 
     frame = "sender"
-    CONFIG_KEYS = ("threshold", "smooth_sigma")
+    RANGES = {"threshold": (0.0, 1.0, True), "smooth_sigma": (0.0, None, True)}
     SEND_KEYS = ("threshold",)
     BANDWIDTH = ("threshold", (0.001, 0.01, 0.05, 0.1, 0.3))
     send_confidence = False
@@ -166,7 +166,7 @@ class DenseComm(nn.Module):
     setting), the others arrive as zero."""
 
     frame = "sender"
-    CONFIG_KEYS = ("threshold",)
+    RANGES = {"threshold": (0.0, 1.0, True)}
     SEND_KEYS = ("threshold",)
     BANDWIDTH = ("threshold", (0.0, 0.3, 0.5, 0.7, 0.9))  # needs SOM: without it there is no M to threshold
 

@@ -5,8 +5,9 @@ frame, ``valid`` (sum N, 1, H, W) bool (cells the agent's map covers), agent 0 o
 ego. A module that also needs the agents' delay / type / speed, the ego's history or what the
 communication stage produced sets ``uses_context = True`` and gets ``ctx=FusionContext``; one
 that keeps the ego's past maps sets ``history_frames``. Register new methods with
-``@register_fusion("name")``; a module reads only the ``model.fusion_args`` keys it lists in
-``CONFIG_KEYS``.
+``@register_fusion("name")``; the module's keyword-only constructor arguments (besides
+``channels``) are its config section ``model.fusion: {type: name, ...}`` (``models/registry.py``),
+``RANGES`` their value checks.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import torch.nn as nn
 from dataclasses import dataclass, field
 
 from ...interfaces import split_by_agent
-from ..registry import registrar
+from ..registry import config_values, registrar
 
 FUSIONS: dict = {}
 
@@ -37,18 +38,14 @@ class FusionContext:
     aux: dict = field(default_factory=dict)
 
 
-register_fusion = registrar(FUSIONS, "fusion")
+register_fusion = registrar(FUSIONS, "fusion", "model.fusion")
 
 
-def build_fusion(name: str, channels: int, args=None) -> nn.Module:
-    """``args`` is ``model.fusion_args``: the module gets the keys its ``CONFIG_KEYS`` names."""
-    if name not in FUSIONS:
-        raise KeyError(f"model.fusion '{name}' is not registered (known: {', '.join(sorted(FUSIONS))})")
-    cls = FUSIONS[name]
-    keys = getattr(cls, "CONFIG_KEYS", ())
-    if keys and args is None:
-        raise ValueError(f"fusion '{name}' needs model.fusion_args ({', '.join(keys)})")
-    return cls(channels=channels, **{k: getattr(args, k) for k in keys})
+def build_fusion(section, channels: int) -> nn.Module:
+    """``section`` is ``model.fusion``: the module named by its ``type`` gets its keys."""
+    if section.type not in FUSIONS:
+        raise KeyError(f"model.fusion.type '{section.type}' is not registered (known: {', '.join(sorted(FUSIONS))})")
+    return FUSIONS[section.type](channels=channels, **config_values(section))
 
 
 def attention_over_agents(xs: torch.Tensor, vs: torch.Tensor, scale: float) -> torch.Tensor:

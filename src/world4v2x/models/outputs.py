@@ -1,0 +1,49 @@
+"""What the model carries between frames (``WorldState``) and returns (``ModelOutput``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class WorldState:
+    """Recurrent state carried between frames, in the ego frame of the last frame.
+
+    hidden: per ConvGRU layer (B, Ch, H, W) (TCE); recon: F(t-1) (B, D, H, W) (TCE); keys:
+    (scenario, ego) per sample, to reset when either changes; history: the ego's own maps of the
+    previous frames, newest first, (B, D, H, W) each, with history_valid (B, K) (fusions with
+    ``history_frames``); memory: per sample, agent id -> (D, H, W) the last map received from it
+    (stateful communication, e.g. CoST).
+    """
+
+    hidden: list
+    recon: torch.Tensor | None
+    keys: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+    history_valid: torch.Tensor | None = None
+    memory: list | None = None
+
+    def detach(self) -> "WorldState":
+        return WorldState([h.detach() for h in self.hidden], None if self.recon is None else self.recon.detach(),
+                          list(self.keys), [h.detach() for h in self.history], self.history_valid,
+                          None if self.memory is None else [{k: v.detach() for k, v in d.items()} for d in self.memory])
+
+
+@dataclass
+class ModelOutput:
+    """Raw head maps plus what evaluation and the figures need (all in the ego frame)."""
+
+    maps: dict
+    x_hat: torch.Tensor  # (B, D, H, W) aggregated map
+    m_hat: torch.Tensor  # (B, 1, H, W) aggregated observability
+    belief: torch.Tensor | None  # (B, Ch, H, W) temporal belief h (None without TCE)
+    recon: torch.Tensor  # (B, D, H, W) what the head saw: F(t) (or X^ without CDR)
+    messages: list  # per sample: the Message of every non-ego agent (eval.comm counts the bytes)
+    state: WorldState | None  # None for models without memory
+    # training only, with model.cdr.denoise_loss_weight > 0: the denoising loss of this frame
+    denoise_loss: torch.Tensor | None = None
+    # late fusion only: per sample (boxes (K, 7), scores (K,)) of all agents in the ego frame,
+    # before NMS; evaluation post-processes these instead of decoding ``maps``
+    boxes: list | None = None
