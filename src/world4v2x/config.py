@@ -527,7 +527,8 @@ def merge_dicts(base: dict, over: dict) -> dict:
     method section whose ``type`` changes: another module's section replaces the base's whole."""
     out = dict(base)
     for k, v in over.items():
-        other_type = isinstance(v, dict) and "type" in v and isinstance(out.get(k), dict) and out[k].get("type") != v["type"]
+        other_type = (isinstance(v, dict) and "type" in v and isinstance(out.get(k), dict)
+                      and out[k].get("type") != v["type"])
         if isinstance(v, dict) and isinstance(out.get(k), dict) and not other_type:
             out[k] = merge_dicts(out[k], v)
         else:
@@ -632,11 +633,13 @@ def upgrade_stored(raw: dict) -> dict:
         data["merge_clouds"] = model.get("mode") == "early"
     comm = model.get("comm")
     if isinstance(comm, dict) and "method" in comm:
-        fields = {f.name for f in dataclasses.fields(_section_schema("model.comm", {"type": comm["method"]}, "stored config"))}
+        schema = _section_schema("model.comm", {"type": comm["method"]}, "stored config")
+        fields = {f.name for f in dataclasses.fields(schema)}
         model["comm"] = {"type": comm["method"]} | {k: v for k, v in comm.items() if k in fields and k != "type"}
     if isinstance(model.get("fusion"), str) or "fusion_args" in model:
         name, bag = model.get("fusion", "max"), model.pop("fusion_args", None) or {}
-        fields = {f.name for f in dataclasses.fields(_section_schema("model.fusion", {"type": name}, "stored config"))}
+        schema = _section_schema("model.fusion", {"type": name}, "stored config")
+        fields = {f.name for f in dataclasses.fields(schema)}
         model["fusion"] = {"type": name} | {k: v for k, v in bag.items() if k in fields and k != "type"}
     raw["data"], raw["model"] = data, model
     return raw

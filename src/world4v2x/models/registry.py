@@ -29,7 +29,10 @@ def section_schema(key: str, name: str, cls: type) -> type:
             raise TypeError(f"{key} '{name}' ({cls.__name__}): constructor argument '{p.name}' must be keyword-only, "
                             "annotated and have a default (it is a config key)")
         d = p.default
-        default = dataclasses.field(default_factory=lambda d=d: list(d)) if isinstance(d, (list, tuple)) else dataclasses.field(default=d)
+        if isinstance(d, (list, tuple)):
+            default = dataclasses.field(default_factory=lambda d=d: list(d))
+        else:
+            default = dataclasses.field(default=d)
         fields.append((p.name, hints[p.name], default))
     ranges = dict(getattr(cls, "RANGES", {}))
     unknown = set(ranges) - {f[0] for f in fields}

@@ -5,9 +5,10 @@ ego frame -> validity-aware aggregation (X^, M^, U^) -> TCE memory (ego-motion-w
 deterministic diffusion -> CenterPoint head. ``som``, ``tce`` and ``cdr`` switch their stage off;
 with all three off this is the frame-wise max-fusion baseline. The comparison methods of
 ``models/baselines`` are the same composition with another registered communication module
-(``model.comm``) and fusion module (``model.fusion``), each a section ``{type: name, ...}``; ``mode: single`` uses the ego's own
-map only, ``mode: late`` fuses every agent's own detections by NMS in the ego frame (trained as
-single), ``mode: early`` gets one merged point cloud per sample from the data layer.
+(``model.comm``) and fusion module (``model.fusion``), each its own config section ``{type:
+name, ...}``; ``model.mode`` picks a registered composition (``models/compositions.py``): single
+uses the ego's own map only, late fuses every agent's own detections by NMS in the ego frame
+(trained as single), early gets one merged point cloud per sample from the data layer.
 """
 
 from __future__ import annotations
