@@ -339,7 +339,8 @@ def test_each_method_declares_its_bandwidth_setting_and_what_may_change_on_its_w
     assert bandwidth_knob("where2comm", True) == ("model.comm.threshold", (0.001, 0.01, 0.05, 0.1, 0.3))
     assert bandwidth_knob("confidence", True) == ("model.comm.threshold", (0.01, 0.05, 0.1, 0.2, 0.4))
     assert bandwidth_knob("ermvp", True) == ("model.comm.sample_ratio", (0.02, 0.05, 0.1, 0.2, 0.5))
-    assert bandwidth_knob("select2col", True) is None and bandwidth_knob("cost", True) is None
+    assert bandwidth_knob("cost", True) == ("model.comm.change_threshold", (0.1, 0.2, 0.4, 0.6, 0.8))
+    assert bandwidth_knob("select2col", True) is None
     assert set(send_keys()) == {"model.comm.threshold", "model.comm.sample_ratio", "model.comm.cluster_ratio",
                                 "model.comm.change_threshold", "model.comm.min_weight"}
 

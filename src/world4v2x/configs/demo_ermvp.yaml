@@ -1,6 +1,6 @@
 # ERMVP: score-net sampling (20 % of the cells) + DPC-kNN clustering of what is sent, window
 # attention fusion with a global branch (models/baselines/ermvp.py).
-base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
+base: demo_maxfuse.yaml
 name: ermvp-demo
 model:
   fusion: {type: ermvp, depth: 1, heads: 4, dim_head: 16, mlp_dim: 64, windows: [4]}

@@ -7,6 +7,7 @@ what is sent, not the weights (an evaluation override, like Where2comm's thresho
   exceeds ``model.comm.threshold`` (0 = the dense map);
 - Where2comm / Confidence-V2X: the confidence threshold ``model.comm.threshold``;
 - ERMVP: the fraction of cells the score net keeps, ``model.comm.sample_ratio``.
+- CoST: the change a cell needs to be sent again, ``model.comm.change_threshold``.
 """
 
 from __future__ import annotations

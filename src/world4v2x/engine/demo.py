@@ -133,7 +133,7 @@ def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=(
 
 
 SWEEP_ROWS = ("world4v2x", "framewise", "single")
-BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "where2comm", "ermvp", "confidence_v2x")
+BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "where2comm", "ermvp", "cost", "confidence_v2x")
 
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,

@@ -34,6 +34,8 @@ class CoSTComm(nn.Module):
     stateful = True
     RANGES = {"change_threshold": (0.0, None, True)}
     SEND_KEYS = ("change_threshold",)
+    # a higher threshold sends fewer changed cells: the AP-against-bandwidth curve
+    BANDWIDTH = ("change_threshold", (0.1, 0.2, 0.4, 0.6, 0.8))
 
     def __init__(self, *, channels: int, som: bool, change_threshold: float = 0.2):
         super().__init__()
