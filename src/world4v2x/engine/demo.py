@@ -43,7 +43,7 @@ DEMO_ROWS = {
     "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation, 1.6 m grid (control)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
-# trained with the same recipe (checkpoints/demo/README.md), shipped at 1.6 m cells. CoST and
+# trained with the same recipe (checkpoints/demo/README.md; its table gives each row's grid). CoST and
 # Confidence-V2X are rebuilt from their published descriptions, without their code.
 COMPARISON_ROWS = {
     "late": ("demo_late", "late fusion (boxes, one NMS in the ego frame)"),
