@@ -465,7 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=_cmd_table)
 
     s = sub.add_parser("bandwidth", help="AP@0.7 against MB per frame at each level of the models' bandwidth setting (async)")
-    s.add_argument("checkpoints", nargs="+", help="checkpoints or run folders (World4V2X, Where2comm, ERMVP, CoST, Confidence-V2X)")
+    s.add_argument("checkpoints", nargs="+", help="checkpoints or run folders of models with a bandwidth setting "
+                   "(its communication module's BANDWIDTH): others are skipped, and when none has one the error names "
+                   "the methods that do")
     s.add_argument("--data", default="data/demo")
     s.add_argument("--split", default="test")
     s.add_argument("--out", default=None, help="folder for bandwidth.{json,md,png} (default runs/bandwidth)")
