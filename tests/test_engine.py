@@ -164,7 +164,8 @@ def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
     from world4v2x.config import load_config
     from world4v2x.engine.demo import DEMO_ROWS, demo_recipe
 
-    steps = {st.name: st for st in demo_recipe(12, 8)}
+    steps = {st.name: st for st in demo_recipe()}  # the defaults are the shipped 12 / 8 epochs
+    assert steps["framewise_pre"].overrides == ("train.epochs=12",)
     assert steps["framewise_pre"].config == "demo_framewise_coarse" and steps["framewise_pre"].init_from is None
     assert steps["framewise_coarse"].init_from == "framewise_pre"
     rows = ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single")
@@ -174,6 +175,16 @@ def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
         assert st.overrides == steps["framewise_coarse"].overrides == ("train.epochs=8", "train.lr=0.0005")
         assert load_config(st.config).model.encoder.layer_strides[0] == 1  # the preset's 0.8 m cells
     assert load_config("demo_framewise_coarse").model.encoder.layer_strides[0] == 2  # 1.6 m
+    short = {st.name: st for st in demo_recipe(3, 2)}
+    assert short["framewise_pre"].overrides == ("train.epochs=3",) and short["single"].overrides[0] == "train.epochs=2"
+
+
+def test_demo_epochs_only_with_train(tmp_path, capsys):
+    from world4v2x.cli import main
+
+    assert main(["demo", "--out", str(tmp_path / "d"), "--epochs", "3", "2"]) == 2
+    assert "--epochs: only with --train" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # refused before anything was written
 
 
 def test_demo_pipeline_on_tiny(tiny_data, urban, tmp_path):

@@ -54,6 +54,10 @@ def test_persistence_is_tracked_in_the_world_frame_while_the_ego_drives():
     # ghost 1: a 4-frame track, then a 1-frame one after the gap; ghost 2: six 1-frame tracks
     assert per == {"frames": 6, "ghosts": 11, "tracks": 8, "longest": 4}
     assert g["per_frame"] == pytest.approx(11 / 6) and g["mean_frames"] == pytest.approx(11 / 8)
+    # by the frame's index in the scenario (bins of 10 frames): frames 0-5 hold 11 ghosts
+    assert g["per_frame_by_index"] == {"0-9": pytest.approx(11 / 6)}
+    late = [{**f, "frame": f["frame"] + 8} for f in frames]  # frames 8-13: 2 + 2 in 0-9, 2 + 2 + 1 + 2 in 10-19
+    assert ghost_rate(late, 0.2)["per_frame_by_index"] == {"0-9": pytest.approx(2.0), "10-19": pytest.approx(7 / 4)}
     # a missing frame of the stream (frame 3 cut out) breaks the track as well
     cut = [f for f in frames if f["frame"] != 3]
     assert ghost_rate(cut, 0.2)["per_scenario"]["s"]["longest"] == 3

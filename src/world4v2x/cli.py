@@ -302,6 +302,8 @@ def _cmd_demo(a) -> int:
 
     from .engine.demo import ALL_ROWS
 
+    if a.epochs and not a.train:
+        raise ValueError("demo --epochs: only with --train (the shipped checkpoints are evaluated as they are)")
     rows = None
     if a.rows:
         bad = [r for r in a.rows if r not in ALL_ROWS]
@@ -309,7 +311,8 @@ def _cmd_demo(a) -> int:
             raise ValueError(f"demo --rows: unknown row(s) {', '.join(bad)} (known: {', '.join(ALL_ROWS)})")
         rows = {r: ALL_ROWS[r] for r in a.rows}
     run_demo(out=a.out, data=a.data, train_models=a.train, progress=not a.quiet, workers=a.workers, seed=a.seed,
-             sweep_frames=a.sweep_frames, rows=rows, force=a.force, urban=None if a.no_urban else a.urban)
+             sweep_frames=a.sweep_frames, rows=rows, force=a.force, urban=None if a.no_urban else a.urban,
+             epochs=tuple(a.epochs) if a.epochs else None)
     return 0
 
 
@@ -490,10 +493,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="the main job: simulate test data, evaluate the shipped models (or --train), write report.md")
     s.add_argument("--out", default="runs/demo")
     s.add_argument("--data", default="data/demo")
-    s.add_argument("--train", action="store_true", help="train the shipped Table 2 recipe stage for stage (1.6 m Model 3, then "
-                                                        "every row at 0.8 m from it) at 3 + 2 + 2 epochs instead of 12 + 8 + 8, "
-                                                        "instead of evaluating checkpoints/demo/*.pt; the comparison rows are "
-                                                        "trained by scripts/train_rows.sh")
+    s.add_argument("--train", action="store_true", help="train the shipped Table 2 recipe stage for stage (Model 3 at 1.6 m for "
+                                                        "12 epochs, fine-tuned there for 8, every Table 2 row at 0.8 m from it for "
+                                                        "8; about 2.5 h on 2 CPU cores) instead of evaluating checkpoints/demo/*.pt; "
+                                                        "the comparison rows are trained by scripts/train_rows.sh")
+    s.add_argument("--epochs", type=COUNT, nargs=2, metavar=("PRE", "FT"), default=None,
+                   help="with --train: epochs of the 1.6 m pre-training and of each fine-tuning (default 12 8, the "
+                        "shipped recipe); fewer train a shorter recipe, not the shipped files")
     s.add_argument("--pretrained", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     s.add_argument("--workers", type=COUNT, default=2, help="simulator processes")
     s.add_argument("--seed", type=NONNEG, default=0, help="simulator seed when the data folder has to be written")

@@ -2,7 +2,8 @@
 # last message the ego holds) and its spatio-temporal attention over the agents and the ego's
 # past maps in place of max pooling, with SOM, TCE, CDR and the burn-in of demo.yaml on top. Its
 # control is the `cost` row (demo_cost.yaml): the difference is what the world model adds to the
-# strongest aggregation of Table 1. A named variant, not the paper's Model 0; not trained yet.
+# strongest aggregation of Table 1. A named variant, not the paper's Model 0 (shipped as
+# checkpoints/demo/w_cost.pt).
 base: demo.yaml
 name: world4v2x-cost-demo
 model:

@@ -26,10 +26,9 @@ REPO = Path(__file__).resolve().parents[3]
 # ----------------------------------------------------------------------------------------------
 
 # The rows of the report, in the paper's order: name -> (config, what the row is). The shipped
-# checkpoints are checkpoints/demo/<name>.pt. The Table 2 rows are on the preset's 0.8 m BEV grid;
-# the `_coarse` pair, the attention pair and the comparison methods on the earlier 1.6 m grid
-# (shipped before the preset moved; not yet retrained): each row is compared with the World4V2X
-# row of its own grid (``WORLD4V2X_ROWS``).
+# checkpoints are checkpoints/demo/<name>.pt, each on the grid checkpoints/demo/README.md gives:
+# the preset's 0.8 m BEV cells, or the earlier 1.6 m for the `_coarse` pair and the rows not yet
+# retrained; each row is compared with the World4V2X row of its own grid (``WORLD4V2X_ROWS``).
 DEMO_ROWS = {
     "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
     "no_som": ("demo_no_som", "Model 1: no SOM"),
@@ -41,6 +40,7 @@ DEMO_ROWS = {
     "framewise_coarse": ("demo_framewise_coarse", "Model 3 on the 1.6 m grid (control of the experiment)"),
     "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^, 1.6 m grid (experiment)"),
     "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation, 1.6 m grid (control)"),
+    "w_cost": ("demo_w_cost", "SOM + TCE + CDR on CoST's communication and fusion (experiment; its control: cost)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
 # trained with the same recipe (checkpoints/demo/README.md; its table gives each row's grid). CoST and
@@ -62,7 +62,7 @@ WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
 # under that change. The report prints these pairs besides every row against World4V2X.
 EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_coarse", "framewise_coarse"),
-                    ("world4v2x_attention", "framewise_attention"))
+                    ("world4v2x_attention", "framewise_attention"), ("w_cost", "cost"))
 
 
 def world4v2x_reference(name: str, results: dict) -> str | None:
@@ -89,9 +89,9 @@ class TrainStep:
     init_from: str | None = None
 
 
-def demo_recipe(pre_epochs: int = 3, ft_epochs: int = 2, ft_lr: float = 5e-4) -> list[TrainStep]:
+def demo_recipe(pre_epochs: int = 12, ft_epochs: int = 8, ft_lr: float = 5e-4) -> list[TrainStep]:
     """The training recipe of the shipped demo rows (checkpoints/demo/README.md), stage for stage,
-    at ``pre_epochs`` / ``ft_epochs`` (the shipped files: 12 / 8): a frame-wise Model 3 is
+    at ``pre_epochs`` / ``ft_epochs`` (the shipped files: 12 / 8, the defaults): a frame-wise Model 3 is
     pre-trained at 1.6 m BEV cells and fine-tuned there (``framewise_coarse``); every Table 2 row,
     Model 3 and single-agent detection included, is then fine-tuned from it at the preset's 0.8 m
     cells for the same number of steps at the same learning rate (rows with a memory with the
@@ -133,20 +133,21 @@ def _ensure_data(data: Path, preset: str, workers: int, progress: bool, splits=(
 
 
 SWEEP_ROWS = ("world4v2x", "framewise", "single")
-BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "where2comm", "ermvp", "cost", "confidence_v2x")
+BANDWIDTH_ROWS = ("world4v2x", "world4v2x_coarse", "w_cost", "where2comm", "ermvp", "cost", "confidence_v2x")
 
 
 def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=True, workers=2, rows=None,
              recipe=None, overrides=(), preset="demo", checkpoints_dir=None, seed: int = 0, sweep_frames: int = 160,
              sweep_levels: dict | None = None, bandwidth_levels: dict | None = None, force: bool = False,
-             urban: str | None = "data/urban") -> Path:
+             urban: str | None = "data/urban", epochs: tuple[int, int] | None = None) -> Path:
     """The main job: simulate the demo data, evaluate the shipped checkpoints (or, with
     ``train_models``, train the recipe from scratch), compare every row with World4V2X by a paired
     bootstrap over the test scenarios, write report.md with the figures; with ``urban`` (a folder,
     the urban test split simulated there when missing) the animation of the urban scenario where a
     vehicle stays hidden longest (``urban_occlusion.gif``).
 
-    ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` / ``sweep_levels`` ({kind:
+    ``epochs`` (pre-training, fine-tuning) shortens the recipe of ``train_models``; None: the
+    shipped 12 / 8. ``rows`` / ``recipe`` / ``overrides`` / ``preset`` / ``checkpoints_dir`` / ``sweep_levels`` ({kind:
     levels}, only those kinds) exist for tests.
     """
     t0 = time.time()
@@ -159,7 +160,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     ckpts, missing = {}, []
     if train_models:
         runs = {}
-        for st in recipe or demo_recipe():
+        for st in recipe or demo_recipe(*(epochs or ())):
             extra = [f"data.root={data}", *st.overrides, *overrides]
             if st.init_from:
                 extra.append(f"train.init_from={runs[st.init_from]}")

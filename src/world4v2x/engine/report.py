@@ -20,7 +20,10 @@ def extras_line(r: dict) -> str:
 
 def ghost_phrase(g: dict) -> str:
     return (f"ghosts {g['per_frame']:.2f}/frame (detections >= {g['distance_m']:g} m from every vehicle of the world "
-            f"state), each lasting {g['mean_frames']:.1f} frames on average, longest {g['longest']}")
+            f"state), each lasting {g['mean_frames']:.1f} frames on average, longest {g['longest']}"
+            + (f"; per frame by the frame's index in its scenario: "
+               + ", ".join(f"{k} {v:.2f}" for k, v in g["per_frame_by_index"].items())
+               if g.get("per_frame_by_index") else ""))
 
 
 def agents_in_ego_frame(fin) -> list:

@@ -11,7 +11,9 @@ street is.
 Persistence: per scenario, in frame order, the ghosts are placed in the world frame (the ego's
 LiDAR pose) and a ghost of frame t continues the track of a ghost of frame t - 1 within ``link``
 metres (greedy, nearest pair first); a track's length is the frames it persists. ``per_frame`` is
-ghosts over frames, ``mean_frames`` the mean track length. Needs the world state (simulated data,
+ghosts over frames, ``mean_frames`` the mean track length, ``per_frame_by_index`` ghosts per frame
+by the frame's index in its scenario in bins of ``INDEX_BIN`` frames (a memory that accumulates
+ghosts shows them growing with the time since the scenario began). Needs the world state (simulated data,
 ``world_state.json``); each frame then carries ``world_boxes`` (every vehicle, ego frame) and
 ``ego_pose`` (4, 4 ego LiDAR to world).
 """
@@ -22,6 +24,7 @@ import numpy as np
 
 GHOST_DISTANCE_M = 2.0
 LINK_M = 2.0
+INDEX_BIN = 10  # frames (1 s at 10 Hz) per bin of ``per_frame_by_index``
 
 
 def footprint_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -109,7 +112,22 @@ def ghost_summary(per: dict, score_threshold: float, distance: float = GHOST_DIS
             "per_scenario": per}
 
 
+def ghosts_by_index(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, width: int = INDEX_BIN) -> dict:
+    """Ghosts per frame by the frame's index in its scenario, in bins of ``width`` frames:
+    ``{"0-9": x, "10-19": y, ...}`` (bins in order, only those holding a frame)."""
+    bins: dict = {}
+    for f in frames:
+        g = int(frame_ghosts(f["pred_boxes"], f["pred_scores"], f["world_boxes"], score_threshold, distance).sum())
+        rec = bins.setdefault(int(f["frame"]) // width, [0, 0])
+        rec[0] += 1
+        rec[1] += g
+    return {f"{b * width}-{b * width + width - 1}": n_g / n for b, (n, n_g) in sorted(bins.items())}
+
+
 def ghost_rate(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, link: float = LINK_M) -> dict | None:
-    """``ghost_summary`` of ``ghost_counts``; None without a world state."""
+    """``ghost_summary`` of ``ghost_counts`` with ``per_frame_by_index``; None without a world state."""
     per = ghost_counts(frames, score_threshold, distance, link)
-    return None if per is None else ghost_summary(per, score_threshold, distance, link)
+    if per is None:
+        return None
+    return {**ghost_summary(per, score_threshold, distance, link),
+            "per_frame_by_index": ghosts_by_index(frames, score_threshold, distance)}
