@@ -55,6 +55,16 @@ class _MultisetAP:
             if b - a > 1 and self.tp_sorted[a:b].any() and not self.tp_sorted[a:b].all():
                 g, f = self.scn_sorted[a:b], self.tp_sorted[a:b]
                 self.mixed.append((int(a), int(b), {int(i): f[g == i] for i in np.unique(g)}))
+        # the mixed ties' detections as flat arrays (tie, scenario, flag), grouped by scenario and,
+        # inside a scenario, by tie and then the scenario's own order: a draw lays every tie out
+        # with a few array operations, not a loop over the ties (bf16 scores make hundreds)
+        pos = np.concatenate([np.arange(a, b) for a, b, _ in self.mixed]) if self.mixed else np.zeros(0, np.int64)
+        tie = np.repeat(np.arange(len(self.mixed)), [b - a for a, b, _ in self.mixed]).astype(np.int64)
+        by_scn = np.argsort(self.scn_sorted[pos], kind="stable")
+        self.m_tie, self.m_tp = tie[by_scn], self.tp_sorted[pos][by_scn]
+        self.m_count = np.bincount(self.scn_sorted[pos], minlength=len(recs)).astype(np.int64)
+        self.m_start = np.r_[0, np.cumsum(self.m_count)[:-1]].astype(np.int64)
+        self.m_first = np.array([a for a, _, _ in self.mixed], dtype=np.int64)
 
     def __call__(self, idx) -> np.ndarray:
         ngt = int(self.num_gt[idx].sum())
@@ -62,12 +72,20 @@ class _MultisetAP:
         w = np.bincount(idx, minlength=len(self.tp))[self.scn_sorted]
         glob = np.repeat(self.tp_sorted, w)
         if self.mixed:
-            end = np.cumsum(w)
-            for a, _, parts in self.mixed:
-                tie = [parts[i] for i in idx if i in parts]
-                if tie:
-                    at = int(end[a - 1]) if a else 0
-                    glob[at : at + sum(len(t) for t in tie)] = np.concatenate(tie)
+            # every drawn copy of a mixed tie's detections, in draw order (scenario by scenario),
+            # then stably by tie: each tie's flags in the concatenation's order, ties in rank order
+            lens = self.m_count[idx]
+            total = int(lens.sum())
+            if total:
+                offs = np.r_[0, np.cumsum(lens)[:-1]]
+                e = np.repeat(self.m_start[idx] - offs, lens) + np.arange(total)
+                ties = self.m_tie[e]
+                o = np.argsort(ties, kind="stable")
+                n_t = np.bincount(ties, minlength=len(self.mixed))
+                end = np.cumsum(w)
+                at = np.where(self.m_first > 0, end[np.maximum(self.m_first - 1, 0)], 0)
+                first = np.cumsum(n_t) - n_t
+                glob[np.repeat(at - first, n_t) + np.arange(total)] = self.m_tp[e[o]]
         ap = {"global": voc_ap(glob, ngt), "local": voc_ap(local, ngt)}
         return np.array([ap[o] for o in ORDERS])
 
