@@ -3,9 +3,11 @@
 - ``bev_frame.png``: one async test frame of the shipped World4V2X on the demo data (every agent's
   LiDAR points in the ego frame, GT, true / false positives, missed boxes, the agents);
 - ``bandwidth.png`` and ``sweep_{delay,loss,noise}.png``: redrawn from the main job's
-  ``results.json`` (``bash scripts/demo.sh`` writes it to runs/demo) where it exists.
+  ``results.json`` (``bash scripts/demo.sh`` writes it to runs/demo) where it exists; ``--bandwidth
+  DIR`` adds the curves of a ``world4v2x bandwidth`` run (its ``bandwidth.json``) to the job's; a row
+  both hold must have the same curve in both (the computation is deterministic), else it is refused.
 
-    .venv/bin/python scripts/make_figures.py [--job runs/demo] [--data data/demo] [--frame 20]
+    .venv/bin/python scripts/make_figures.py [--job runs/demo] [--bandwidth DIR ...] [--data data/demo] [--frame 20]
 """
 
 from __future__ import annotations
@@ -38,14 +40,26 @@ def bev_frame(data: Path, out: Path, frame: int, ckpt: Path) -> None:
     Image.fromarray(img).save(out / "bev_frame.png")
 
 
-def job_figures(job: Path, out: Path) -> list[str]:
+def job_figures(job: Path, out: Path, extra_bandwidth=()) -> list[str]:
     from world4v2x.engine.bandwidth import plot_bandwidth
     from world4v2x.engine.sweep import plot_sweep
 
     res = json.loads((job / "results.json").read_text())
+    curves = dict(res.get("bandwidth") or {})
+    for folder in extra_bandwidth:
+        path = Path(folder) / "bandwidth.json"
+        try:
+            more = json.loads(path.read_text())["results"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"error: {path}: not the bandwidth.json of a `world4v2x bandwidth` run ({exc})")
+        differ = sorted(n for n in set(more) & set(curves) if more[n] != curves[n])
+        if differ:
+            raise SystemExit(f"error: {path}: curve(s) {', '.join(differ)} differ from the same row's in "
+                             f"{job / 'results.json'} or an earlier --bandwidth folder (one curve per row)")
+        curves.update(more)
     made = []
-    if res.get("bandwidth"):
-        plot_bandwidth(res["bandwidth"], out / "bandwidth.png")
+    if curves:
+        plot_bandwidth(curves, out / "bandwidth.png")
         made.append("bandwidth.png")
     for kind, pts in (res.get("sweeps") or {}).items():
         plot_sweep(pts, kind, out / f"sweep_{kind}.png")
@@ -59,6 +73,8 @@ def main() -> int:
     ap.add_argument("--data", default=str(REPO / "data" / "demo"), help="the demo dataset (its test split)")
     ap.add_argument("--frame", type=int, default=20, help="frame of the first test scenario to draw")
     ap.add_argument("--checkpoint", default=str(REPO / "checkpoints" / "demo" / "world4v2x.pt"))
+    ap.add_argument("--bandwidth", nargs="*", default=[], metavar="DIR",
+                    help="`world4v2x bandwidth` output folders whose curves join the job's in bandwidth.png")
     ap.add_argument("--out", default=str(REPO / "docs" / "images"))
     a = ap.parse_args()
     out = Path(a.out)
@@ -67,7 +83,7 @@ def main() -> int:
     print(f"wrote {out / 'bev_frame.png'}")
     job = Path(a.job)
     if (job / "results.json").is_file():
-        for name in job_figures(job, out):
+        for name in job_figures(job, out, a.bandwidth):
             print(f"wrote {out / name}")
     else:
         print(f"{job}/results.json not found: run `bash scripts/demo.sh` for the bandwidth and sweep figures", file=sys.stderr)

@@ -155,3 +155,41 @@ def test_predictions_saved_without_the_world_state_read_it_from_their_dataset(ev
     index["context"]["results"]["dataset"] = str(tmp_path / "gone")
     (old / "index.json").write_text(json.dumps(index))
     assert "ghosts" not in results_from_predictions(old)
+
+
+def test_make_figures_adds_a_separate_bandwidth_run_to_the_job_curves(tmp_path):
+    """scripts/make_figures.py --bandwidth DIR: the curves of a `bandwidth` run join the main job's
+    in bandwidth.png; a row both hold must have the same curve in both."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("make_figures", Path(__file__).parents[1] / "scripts" / "make_figures.py")
+    mf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mf)
+
+    def curve(ap07):
+        return {"knob": "model.comm.threshold", "points": [
+            {"level": lv, "mb_per_frame": mb, "log2_bytes": 0.0, "ap": {"0.7": {"global": ap07 - lv / 10, "local": 0.0}}}
+            for lv, mb in ((0.0, 3.0), (0.5, 1.0))]}
+
+    job, extra, out = tmp_path / "job", tmp_path / "bw", tmp_path / "img"
+    for d in (job, extra, out):
+        d.mkdir()
+    (job / "results.json").write_text(json.dumps({"bandwidth": {"world4v2x": curve(0.7)}}))
+    (extra / "bandwidth.json").write_text(json.dumps({"split": "test", "setting": "async",
+                                                      "results": {"w_cost": curve(0.75), "world4v2x": curve(0.7)}}))
+    import world4v2x.engine.bandwidth as bw
+
+    seen, orig = {}, bw.plot_bandwidth
+    bw.plot_bandwidth = lambda res, path: (seen.update(res), orig(res, path))  # what is drawn
+    try:
+        assert mf.job_figures(job, out, [extra]) == ["bandwidth.png"]
+    finally:
+        bw.plot_bandwidth = orig
+    assert sorted(seen) == ["w_cost", "world4v2x"] and (out / "bandwidth.png").stat().st_size > 0
+    (extra / "bandwidth.json").write_text(json.dumps({"results": {"world4v2x": curve(0.6)}}))
+    with pytest.raises(SystemExit, match="differ from the same row's"):
+        mf.job_figures(job, out, [extra])
+    (extra / "bandwidth.json").write_text("{}")
+    with pytest.raises(SystemExit, match="not the bandwidth.json"):
+        mf.job_figures(job, out, [extra])
