@@ -70,10 +70,12 @@ def _link(prev: np.ndarray, cur: np.ndarray, radius: float) -> dict:
     return out
 
 
-def ghost_counts(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, link: float = LINK_M) -> dict | None:
+def ghost_counts(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, link: float = LINK_M,
+                 by_index: dict | None = None) -> dict | None:
     """Per scenario ``{"frames", "ghosts", "tracks", "longest"}`` (every ghost adds one frame to
     its track, so ``ghosts / tracks`` is the mean persistence; ``longest``: the longest track, in
-    frames), or None where a frame has no world state."""
+    frames), or None where a frame has no world state. ``by_index``, when given, is filled with
+    ``{bin: [frames, ghosts]}`` over the frames' indices in their scenarios (``INDEX_BIN`` wide)."""
     if not frames or any(f.get("world_boxes") is None or f.get("ego_pose") is None for f in frames):
         return None
     per: dict = {}
@@ -84,6 +86,10 @@ def ghost_counts(frames, score_threshold: float, distance: float = GHOST_DISTANC
         rec["frames"] += 1
         pb = np.asarray(f["pred_boxes"], dtype=np.float64).reshape(-1, 7)
         g = frame_ghosts(pb, f["pred_scores"], f["world_boxes"], score_threshold, distance)
+        if by_index is not None:
+            b = by_index.setdefault(int(f["frame"]) // INDEX_BIN, [0, 0])
+            b[0] += 1
+            b[1] += int(g.sum())
         pose = np.asarray(f["ego_pose"], dtype=np.float64)
         xy = pb[g, :2] @ pose[:2, :2].T + pose[:2, 3]
         last = state.get(scn)
@@ -112,22 +118,11 @@ def ghost_summary(per: dict, score_threshold: float, distance: float = GHOST_DIS
             "per_scenario": per}
 
 
-def ghosts_by_index(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, width: int = INDEX_BIN) -> dict:
-    """Ghosts per frame by the frame's index in its scenario, in bins of ``width`` frames:
-    ``{"0-9": x, "10-19": y, ...}`` (bins in order, only those holding a frame)."""
-    bins: dict = {}
-    for f in frames:
-        g = int(frame_ghosts(f["pred_boxes"], f["pred_scores"], f["world_boxes"], score_threshold, distance).sum())
-        rec = bins.setdefault(int(f["frame"]) // width, [0, 0])
-        rec[0] += 1
-        rec[1] += g
-    return {f"{b * width}-{b * width + width - 1}": n_g / n for b, (n, n_g) in sorted(bins.items())}
-
-
 def ghost_rate(frames, score_threshold: float, distance: float = GHOST_DISTANCE_M, link: float = LINK_M) -> dict | None:
     """``ghost_summary`` of ``ghost_counts`` with ``per_frame_by_index``; None without a world state."""
-    per = ghost_counts(frames, score_threshold, distance, link)
+    bins: dict = {}
+    per = ghost_counts(frames, score_threshold, distance, link, bins)
     if per is None:
         return None
-    return {**ghost_summary(per, score_threshold, distance, link),
-            "per_frame_by_index": ghosts_by_index(frames, score_threshold, distance)}
+    by_index = {f"{b * INDEX_BIN}-{b * INDEX_BIN + INDEX_BIN - 1}": g / n for b, (n, g) in sorted(bins.items())}
+    return {**ghost_summary(per, score_threshold, distance, link), "per_frame_by_index": by_index}
