@@ -79,5 +79,5 @@ def urban(tmp_path_factory):
     from world4v2x.sim import simulate_dataset
 
     root = tmp_path_factory.mktemp("urban")
-    simulate_dataset(root, "urban", scenarios=4, frames=12, seed=7, progress=False, splits=["test"])
+    simulate_dataset(root, "urban", scenarios=16, frames=12, seed=4, progress=False, splits=["test"])  # test: 16 // 4
     return root

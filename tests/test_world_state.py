@@ -232,6 +232,13 @@ def test_stats_counts_the_visibility_classes_and_points_per_box(tiny_data, tmp_p
     assert set(doc) == {"train", "validate", "test"} and doc["test"]["vehicles_in_range"] == s["vehicles_in_range"]
     assert "occluded_recent" in capsys.readouterr().out
     assert main(["-q", "stats", str(tiny_data), "--config", "tiny", "--json", str(out)]) == 2  # not replaced
+    # without --config: the config named like the preset that wrote the data (tiny), its window stated
+    from world4v2x.data.stats import preset_config
+
+    assert preset_config(tiny_data) == "tiny" and preset_config(tmp_path / "nothing") == "demo"
+    assert main(["-q", "stats", str(tiny_data), "--json", str(out), "--force"]) == 0
+    assert json.loads(out.read_text())["test"]["recent_frames"] == cfg.data.recent_frames
+    assert f"the last {cfg.data.recent_frames} frames" in capsys.readouterr().out
     # real data (no world state): the classes are not measured, the rest is
     root = tmp_path / "real"
     shutil.copytree(tiny_data / "test", root / "test")

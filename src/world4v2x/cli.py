@@ -40,14 +40,17 @@ def _cmd_prepare(a) -> int:
 
 def _cmd_stats(a) -> int:
     from .config import load_config
-    from .data.stats import dataset_stats, stats_table
+    from .data.stats import dataset_stats, preset_config, stats_table
     from .engine.evaluate import write_json
 
     if a.json and Path(a.json).exists() and not a.force:
         print(f"error: {a.json} already exists; pass --force to replace it, or choose another --json", file=sys.stderr)
         return 2
-    cfg = load_config(a.config, [f"data.root={a.dataset}"])
+    name = a.config or preset_config(a.dataset)
+    cfg = load_config(name, [f"data.root={a.dataset}"])
     stats = dataset_stats(cfg, a.splits.split(",") if a.splits else None)
+    print(f"config {name}: evaluation range {list(cfg.data.eval_range)}, occluded_recent = seen by a member "
+          f"within the last {cfg.data.recent_frames} frames")
     print(stats_table(stats))
     if a.json:
         write_json(stats, a.json)
@@ -377,7 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("stats", help="per split: GT per frame, in-range vehicles by visibility class, points per box, agents")
     s.add_argument("dataset", help="dataset root")
-    s.add_argument("--config", default="demo", help="config for the ranges and the agent rule (default: demo)")
+    s.add_argument("--config", default=None, help="config for the ranges, the agent rule and data.recent_frames (default: "
+                   "the one named like the simulator preset that wrote the data, e.g. urban; else demo)")
     s.add_argument("--splits", default=None, help="comma-separated subset of train,validate,test (default: those present)")
     s.add_argument("--json", default=None, help="also write the figures here")
     s.add_argument("--force", action="store_true", help="replace an existing --json file")

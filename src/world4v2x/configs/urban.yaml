@@ -7,3 +7,6 @@ name: world4v2x-urban
 data:
   root: data/urban
   gt: recent
+  # 2 s: a car hidden behind a passing bus or a parked truck for up to 2 s stays ground truth (at
+  # 10 m/s it has moved 20 m, within reach of a belief warped with the ego's motion)
+  recent_frames: 20

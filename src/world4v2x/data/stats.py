@@ -46,7 +46,7 @@ def split_stats(cfg: Config, split: str) -> dict:
                 classes[GT_CLASSES[c]] += 1
     out = {"scenarios": len(scenarios), "frames": len(gt_per_frame), "gt_per_frame": _summary(gt_per_frame),
            "gt_boxes": int(sum(gt_per_frame)), "points_per_gt_box": _summary(points), "agents_per_frame": _summary(agents),
-           "world_state": has_world}
+           "world_state": has_world, "recent_frames": cfg.data.recent_frames}
     if has_world:
         in_range = sum(classes[c] for c in GT_CLASSES if c != "cav")
         out.update({"vehicles_in_range": in_range, **{c: classes[c] for c in GT_CLASSES if c != "cav"},
@@ -93,6 +93,26 @@ def longest_disappearance(cfg: Config, split: str = "test") -> dict | None:
                         runs[v] = (t, 1)
             last = now
     return best
+
+
+def preset_config(root) -> str:
+    """The config matching the simulator preset that wrote ``root`` (its scenarios'
+    ``data_protocol.yaml``: ``simulator.preset``) where one is shipped under that name, else
+    ``demo``: the ranges, agent rule and ``data.recent_frames`` the data was built for."""
+    import yaml
+
+    from ..config import CONFIG_DIR
+
+    for split in SPLITS:
+        for proto in sorted((Path(root) / split).glob("*/data_protocol.yaml"))[:1]:
+            try:
+                name = ((yaml.safe_load(proto.read_text()) or {}).get("simulator") or {}).get("preset")
+            except (OSError, yaml.YAMLError, AttributeError):
+                name = None
+            if isinstance(name, str) and name and (CONFIG_DIR / f"{name}.yaml").is_file():
+                return name
+            return "demo"
+    return "demo"
 
 
 def dataset_stats(cfg: Config, splits=None) -> dict:

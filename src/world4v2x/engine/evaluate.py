@@ -209,6 +209,7 @@ def run_context(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc
         "setting": dataclasses.asdict(wild) | {"delay_frames": wild.delay_frames},
         "eval_range": list(cfg.data.eval_range),
         "ground_truth": cfg.data.gt,
+        **({"recent_frames": cfg.data.recent_frames} if cfg.data.gt != "visible" else {}),
         "protocol": {"name": cfg.data.protocol, "max_agents": cfg.data.max_agents, "comm_range_m": cfg.data.comm_range,
                      "test_ego": ("first agent of OpenCOOD's string order of the folder names" if cfg.data.protocol == "opencood"
                                   else "smallest CAV id")},

@@ -46,6 +46,7 @@ class SimPreset:
     warmup_steps: int = 30
     layout: Layout = field(default_factory=Layout)
     vehicle_types: tuple = tuple(VEHICLE_TYPES)
+    parked_types: tuple | None = None  # the parked vehicles' own mix; vehicle_types where None
 
 
 PRESETS = {
@@ -70,13 +71,14 @@ PRESETS = {
     # built for occlusion: one lane per direction between continuous blocks at the kerb, every
     # town with intersections, parked vehicles along both kerbs, buses and trucks in the mix,
     # the ego and one more CAV, an RSU at an intersection corner in about half the towns, the demo
-    # LiDAR; demo-sized (scenarios, frames)
+    # LiDAR. Scenarios of 8 s (80 frames; OPV2V's run longer still), so that most frames have a
+    # full window of data.recent_frames behind them; train + validate hold the frames of demo's
     "urban": SimPreset(
         "urban",
         LidarSpec(channels=32, fov_up=2, fov_down=-25, max_range=70, azimuth_steps=720),
         LidarSpec(channels=32, fov_up=0, fov_down=-30, max_range=70, azimuth_steps=720),
-        scenarios={"train": 10, "validate": 3, "test": 8},
-        frames=40, cavs=(2, 2), rsus=(0, 1), half_length=90, moving=(28, 36), parked=(26, 36),
+        scenarios={"train": 5, "validate": 2, "test": 8},
+        frames=80, cavs=(2, 2), rsus=(0, 1), half_length=90, moving=(28, 36), parked=(10, 16),
         patches=(0, 1), warmup_steps=30,
         layout=Layout(kinds=(("intersection", 0.35), ("grid", 0.65)), lanes=1, setback=2.8, setback_jitter=0.8,
                       block_width=(8.0, 24.0), block_gap=(1.0, 4.0), block_prob=0.95, height=(8.0, 30.0),
@@ -158,7 +160,8 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
     town = make_town(rng, preset.half_length, preset.layout)
     tr = spawn_traffic(rng, town, int(rng.integers(*np.add(preset.moving, (0, 1)))),
                        int(rng.integers(*np.add(preset.parked, (0, 1)))), lanes=preset.layout.lanes,
-                       types=list(preset.vehicle_types), parked_gap=preset.layout.parked_gap)
+                       types=list(preset.vehicle_types), parked_gap=preset.layout.parked_gap,
+                       parked_types=None if preset.parked_types is None else list(preset.parked_types))
     patches = make_patches(rng, town, int(rng.integers(*np.add(preset.patches, (0, 1)))))
     t_sim = 0.0
     for _ in range(preset.warmup_steps):
