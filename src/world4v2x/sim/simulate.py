@@ -72,7 +72,8 @@ PRESETS = {
     # town with intersections, parked vehicles along both kerbs, buses and trucks in the mix,
     # the ego and one more CAV, an RSU at an intersection corner in about half the towns, the demo
     # LiDAR. Scenarios of 8 s (80 frames; OPV2V's run longer still), so that most frames have a
-    # full window of data.recent_frames behind them; train + validate hold the frames of demo's
+    # full window of data.recent_frames behind them; train + validate hold about demo's frames
+    # (7 x 80 = 560 against 13 x 40 = 520)
     "urban": SimPreset(
         "urban",
         LidarSpec(channels=32, fov_up=2, fov_down=-25, max_range=70, azimuth_steps=720),
