@@ -83,22 +83,6 @@ def test_urban_writes_the_opv2v_format_with_buses_parked_at_the_kerb(urban):
     assert {p.suffix for p in agents[0].iterdir()} == {".pcd", ".yaml"}  # OPV2V's layout, nothing new
 
 
-def test_parked_vehicles_draw_from_their_own_mix():
-    """A preset's ``parked_types`` (delivery vans and trucks at the kerb) are what the parked
-    vehicles are drawn from; the moving ones keep ``vehicle_types``."""
-    import numpy as np
-
-    from world4v2x.sim.town import Layout, make_town, spawn_traffic
-
-    rng = np.random.default_rng(3)
-    town = make_town(rng, 90.0, Layout(kinds=(("grid", 1.0),), lanes=1))
-    car, bus = ("car", (2.25, 0.95, 0.75), 1.0), ("bus", (6.0, 1.27, 1.6), 1.0)
-    tr = spawn_traffic(rng, town, 12, 10, lanes=1, types=[car], parked_gap=1.5, parked_types=[bus])
-    assert tr.parked.sum() >= 5 and (~tr.parked).sum() >= 5
-    assert np.allclose(tr.half[tr.parked] / np.array(bus[1]), 1.0, atol=0.051)
-    assert np.allclose(tr.half[~tr.parked] / np.array(car[1]), 1.0, atol=0.051)
-
-
 def test_the_heatmap_loss_leaves_a_dont_care_footprint_alone():
     grid = BEVGrid(-25.6, -12.8, 0.8, 0.8, 32, 64)
     head = CenterPointHead(in_channels=8, channels=8)

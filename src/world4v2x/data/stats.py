@@ -103,16 +103,12 @@ def preset_config(root) -> str:
 
     from ..config import CONFIG_DIR
 
-    for split in SPLITS:
-        for proto in sorted((Path(root) / split).glob("*/data_protocol.yaml"))[:1]:
-            try:
-                name = ((yaml.safe_load(proto.read_text()) or {}).get("simulator") or {}).get("preset")
-            except (OSError, yaml.YAMLError, AttributeError):
-                name = None
-            if isinstance(name, str) and name and (CONFIG_DIR / f"{name}.yaml").is_file():
-                return name
-            return "demo"
-    return "demo"
+    protos = [p for split in SPLITS for p in sorted((Path(root) / split).glob("*/data_protocol.yaml"))]
+    try:
+        name = ((yaml.safe_load(protos[0].read_text()) or {}).get("simulator") or {}).get("preset")
+    except (IndexError, OSError, yaml.YAMLError, AttributeError):
+        name = None
+    return name if isinstance(name, str) and name and (CONFIG_DIR / f"{name}.yaml").is_file() else "demo"
 
 
 def dataset_stats(cfg: Config, splits=None) -> dict:

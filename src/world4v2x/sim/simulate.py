@@ -46,7 +46,6 @@ class SimPreset:
     warmup_steps: int = 30
     layout: Layout = field(default_factory=Layout)
     vehicle_types: tuple = tuple(VEHICLE_TYPES)
-    parked_types: tuple | None = None  # the parked vehicles' own mix; vehicle_types where None
 
 
 PRESETS = {
@@ -161,8 +160,7 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
     town = make_town(rng, preset.half_length, preset.layout)
     tr = spawn_traffic(rng, town, int(rng.integers(*np.add(preset.moving, (0, 1)))),
                        int(rng.integers(*np.add(preset.parked, (0, 1)))), lanes=preset.layout.lanes,
-                       types=list(preset.vehicle_types), parked_gap=preset.layout.parked_gap,
-                       parked_types=None if preset.parked_types is None else list(preset.parked_types))
+                       types=list(preset.vehicle_types), parked_gap=preset.layout.parked_gap)
     patches = make_patches(rng, town, int(rng.integers(*np.add(preset.patches, (0, 1)))))
     t_sim = 0.0
     for _ in range(preset.warmup_steps):

@@ -206,10 +206,9 @@ class Traffic:
 
 
 def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int, types=VEHICLE_TYPES,
-                  parked_gap: float | None = None, parked_types=None) -> Traffic:
+                  parked_gap: float | None = None) -> Traffic:
     """Places moving vehicles along routes (spaced) and parked vehicles at the kerb (``types``:
-    (name, half extents, frequency) to draw from; ``parked_types``: the parked vehicles' own mix,
-    ``types`` where None)."""
+    (name, half extents, frequency) to draw from)."""
     probs = np.array([t[2] for t in types])
     probs /= probs.sum()
     routes, ss = [], []
@@ -225,15 +224,9 @@ def spawn_traffic(rng, town: Town, n_moving: int, n_parked: int, lanes: int, typ
         routes.append(r)
         ss.append(s)
     n = len(routes)
-    if parked_types is None:
-        kinds = rng.choice(len(types), size=n + n_parked, p=probs)
-        half = np.array([types[k][1] for k in kinds], dtype=np.float64)
-    else:
-        pp = np.array([t[2] for t in parked_types])
-        pk = rng.choice(len(parked_types), size=n_parked, p=pp / pp.sum())
-        half = np.array([types[k][1] for k in rng.choice(len(types), size=n, p=probs)]
-                        + [parked_types[k][1] for k in pk], dtype=np.float64).reshape(-1, 3)
-    half *= rng.uniform(0.95, 1.05, size=(len(half), 1))
+    kinds = rng.choice(len(types), size=n + n_parked, p=probs)
+    half = np.array([types[k][1] for k in kinds], dtype=np.float64)
+    half *= rng.uniform(0.95, 1.05, size=(len(kinds), 1))
     px, py, pyaw = [], [], []
     tries = 0
     while len(px) < n_parked and tries < (n_moving + n_parked) * 50:
