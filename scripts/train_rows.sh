@@ -6,9 +6,19 @@
 # short by MINUTES (per call) is resumed from its latest.pt by the next call; a finished row is
 # exported to OUT/<row>_s<SEED>/<row>.pt and skipped afterwards.
 #   ROWS="attfuse cost" SEED=0 MINUTES=60 bash scripts/train_rows.sh
+# W4V_PYTHON: an interpreter that already has torch and this package's needs (a CUDA machine's
+# python3, with PYTHONPATH=src): used instead of the set-up's .venv. EXTRA: more key=value overrides
+# for a new run (say train.num_workers=8 where there are cores to spare).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+if [ -n "${W4V_PYTHON:-}" ]; then
+  PY=$W4V_PYTHON
+  W="$PY -m world4v2x.cli -q"
+else
+  bash scripts/setup.sh
+  PY=.venv/bin/python
+  W=".venv/bin/world4v2x -q"
+fi
 ROWS=${ROWS:-"attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention"}
 SEED=${SEED:-0}
 FT=${FT:-8}
@@ -16,8 +26,7 @@ START=${START:-checkpoints/demo/framewise_coarse.pt}
 OUT=${OUT:-runs/table1}
 DATA=${DATA:-data/demo}
 MINUTES=${MINUTES:-}
-PY=.venv/bin/python
-W=".venv/bin/world4v2x -q"
+EXTRA=${EXTRA:-}
 budget=(); [ -n "$MINUTES" ] && budget=(--max-minutes "$MINUTES")
 finished() {  # 0 when RUN/latest.pt holds the last step of its schedule
   "$PY" - "$1/latest.pt" <<'PY'
@@ -51,7 +60,7 @@ PY
     $W train --resume "$run" "${budget[@]}"
   else
     $W train "$cfg" --out "$run" --force "${budget[@]}" data.root="$DATA" train.init_from="$START" \
-        train.epochs="$FT" train.lr=0.0005 train.seed="$SEED"
+        train.epochs="$FT" train.lr=0.0005 train.seed="$SEED" $EXTRA
   fi
   echo "$name seed $SEED: $(( ($(date +%s) - t0) / 60 )) min this call" | tee -a "$OUT/minutes.log"
   if finished "$run"; then

@@ -91,6 +91,26 @@ def test_compare_and_table_work_from_saved_predictions(evaluated, capsys):
     assert "| saved | +0.00 [+0.00, +0.00]" in capsys.readouterr().out
 
 
+def test_compare_reads_gzipped_results_as_kept_for_the_seed_rows(evaluated, tmp_path, capsys):
+    import gzip
+    import shutil
+
+    _, ev = evaluated
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    with open(ev / "results.json", "rb") as src, gzip.open(kept / "results.json.gz", "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    capsys.readouterr()
+    # the folder (results.json.gz inside) and the file itself, against the plain results.json
+    for path in (kept, kept / "results.json.gz"):
+        assert main(["-q", "compare", str(path), str(ev), "--n-boot", "50"]) == 0
+        assert "+0.00 | [+0.00, +0.00] | no |" in capsys.readouterr().out
+    (kept / "results.json.gz").write_bytes(gzip.compress(b'{"sync": ')[:-4])  # cut short
+    assert main(["-q", "compare", str(kept), str(ev)]) == 2
+    err = capsys.readouterr().err
+    assert "results.json.gz" in err and "cannot read results" in err and err.count("\n") == 1
+
+
 def test_damaged_predictions_are_one_line_errors(evaluated, tmp_path, capsys):
     import shutil
 

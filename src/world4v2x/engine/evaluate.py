@@ -259,7 +259,9 @@ class ResultsReadError(ValueError):
 def read_results(path) -> dict:
     """``{setting: results}`` from results.json (or its folder), or from saved predictions (``eval
     --save-predictions``): a predictions folder ``.../predictions`` (both settings) or
-    ``.../predictions/<setting>``; an eval folder without results.json is read from its predictions."""
+    ``.../predictions/<setting>``; an eval folder without results.json is read from its predictions.
+    A gzipped copy (``results.json.gz``, as kept beside the docs for the seeds' rows) reads the same."""
+    import gzip
     import json
 
     from ..eval.predictions import PredictionsError
@@ -269,6 +271,8 @@ def read_results(path) -> dict:
         if p.is_dir() and (p / "index.json").is_file():
             r = results_from_predictions(p)
             return {r["setting"]["setting"]: r}
+        if p.is_dir() and not (p / "results.json").exists() and (p / "results.json.gz").is_file():
+            p = p / "results.json.gz"
         pred = p if p.name == "predictions" else (p / "predictions" if p.is_dir() and not (p / "results.json").exists() else None)
         if pred is not None and pred.is_dir():
             out = {}
@@ -280,8 +284,11 @@ def read_results(path) -> dict:
                 return out
             raise ResultsReadError(f"{pred}: holds no predictions (predictions/<setting>/index.json)")
         p = p / "results.json" if p.is_dir() else p
+        if p.name.endswith(".gz"):
+            with gzip.open(p, "rt") as fh:
+                return json.load(fh)
         return json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, EOFError, json.JSONDecodeError) as exc:
         raise ResultsReadError(f"{p}: cannot read results ({exc})") from None
     except PredictionsError as exc:
         raise ResultsReadError(str(exc)) from None
