@@ -1,6 +1,6 @@
 # Select2Col: collaborator weighting/selection by confidence overlap and delay, the ego's two
 # past maps as extra inputs, hierarchical attention fusion (models/baselines/select2col.py).
-base: demo_maxfuse_coarse.yaml  # 1.6 m cells until retrained on the 0.8 m preset grid
+base: demo_maxfuse.yaml
 name: select2col-demo
 model:
   fusion: {type: select2col, history_frames: 2}
