@@ -260,7 +260,7 @@ def read_results(path) -> dict:
     """``{setting: results}`` from results.json (or its folder), or from saved predictions (``eval
     --save-predictions``): a predictions folder ``.../predictions`` (both settings) or
     ``.../predictions/<setting>``; an eval folder without results.json is read from its predictions.
-    A gzipped copy (``results.json.gz``, as kept beside the docs for the seeds' rows) reads the same."""
+    A gzipped copy (``results.json.gz``, or a folder holding one, as kept in ``results/``) reads the same."""
     import gzip
     import json
 
