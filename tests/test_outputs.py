@@ -91,7 +91,7 @@ def test_compare_and_table_work_from_saved_predictions(evaluated, capsys):
     assert "| saved | +0.00 [+0.00, +0.00]" in capsys.readouterr().out
 
 
-def test_compare_reads_gzipped_results_as_kept_for_the_seed_rows(evaluated, tmp_path, capsys):
+def test_compare_reads_gzipped_results_as_kept_in_results_folder(evaluated, tmp_path, capsys):
     import gzip
     import shutil
 
