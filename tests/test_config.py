@@ -14,9 +14,8 @@ def test_shipped_configs_load_and_derive_sizes():
     assert load_config("demo_single").model.mode == "single"
     fw = load_config("demo_framewise").model  # the paper's Model 3: SOM on, TCE and CDR off
     assert fw.som.enabled and not (fw.tce.enabled or fw.cdr.enabled)
-    # the earlier 1.6 m grid (the first block at stride 2), otherwise Model 0 / Model 3 / max fusion
-    for name, base in (("demo_coarse", "demo"), ("demo_framewise_coarse", "demo_framewise"),
-                       ("demo_maxfuse_coarse", "demo_maxfuse")):
+    # the earlier 1.6 m grid (the first block at stride 2), otherwise Model 0 / Model 3
+    for name, base in (("demo_coarse", "demo"), ("demo_framewise_coarse", "demo_framewise")):
         f, b = load_config(name), load_config(base)
         assert f.bev_shape == (32, 64) and f.bev_cell == pytest.approx((1.6, 1.6))
         assert f.model.encoder.layer_strides == [2, 2, 2]

@@ -1,7 +1,7 @@
 # The demo preset's earlier grid: the backbone's first block at
 # stride 2, so the maps and the head are at 1.6 m cells (a car is 3 x 1 cells). World4V2X (Model 0)
-# on that grid; its control is `demo_framewise_coarse`. The comparison methods and the attention
-# experiment are shipped at this grid (they base on the `_coarse` configs) until retrained.
+# on that grid; its control is `demo_framewise_coarse`: the grid experiment (every other row is at
+# the preset's 0.8 m cells).
 base: demo.yaml
 name: world4v2x-coarse-demo
 model:

@@ -27,8 +27,8 @@ REPO = Path(__file__).resolve().parents[3]
 
 # The rows of the report, in the paper's order: name -> (config, what the row is). The shipped
 # checkpoints are checkpoints/demo/<name>.pt, each on the grid checkpoints/demo/README.md gives:
-# the preset's 0.8 m BEV cells, or the earlier 1.6 m for the `_coarse` pair and the rows not yet
-# retrained; each row is compared with the World4V2X row of its own grid (``WORLD4V2X_ROWS``).
+# the preset's 0.8 m BEV cells, or the earlier 1.6 m for the `_coarse` pair (the grid experiment);
+# each row is compared with the World4V2X row of its own grid (``WORLD4V2X_ROWS``).
 DEMO_ROWS = {
     "world4v2x": ("demo", "Model 0: SOM + TCE + CDR (full)"),
     "no_som": ("demo_no_som", "Model 1: no SOM"),
@@ -38,8 +38,8 @@ DEMO_ROWS = {
     "single": ("demo_single", "single agent (no communication)"),
     "world4v2x_coarse": ("demo_coarse", "Model 0 on the earlier 1.6 m grid (experiment)"),
     "framewise_coarse": ("demo_framewise_coarse", "Model 3 on the 1.6 m grid (control of the experiment)"),
-    "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^, 1.6 m grid (experiment)"),
-    "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation, 1.6 m grid (control)"),
+    "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^ (experiment; its control: framewise_attention)"),
+    "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control)"),
     "w_cost": ("demo_w_cost", "SOM + TCE + CDR on CoST's communication and fusion (experiment; its control: cost)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
