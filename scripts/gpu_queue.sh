@@ -5,9 +5,11 @@
 # README.md) and leave under OUT each finished row's exported checkpoint (<row>_s<seed>.pt), the GPU
 # check's JSON and one archive of the logs and TensorBoard files (logs.tgz): at most 8 files.
 #   OUT=$OUT QUEUE="cost:2 w_cost:2 framewise:1" bash scripts/gpu_queue.sh
-# QUEUE: row:seed items (a row is a config demo_<row>, world4v2x the config demo). LIMIT_S: the
-# seconds the whole call may take (default 540); a row starts only with 3 minutes left and is cut by
-# --max-minutes before the limit (a cut row is not exported: the machine does not keep it).
+# QUEUE: row:seed items (a row is a config demo_<row>, world4v2x the config demo). PRESET=urban: the
+# urban data (simulated here when missing) and its configs urban_<row> (scripts/train_rows.sh).
+# LIMIT_S: the seconds the whole call may take (default 540); a row starts only with 3 minutes left
+# and is cut by --max-minutes before the limit (a cut row is not exported: the machine does not keep
+# it).
 # On the CPU, tiny (a rehearsal, not figures):
 #   OUT=/tmp/q W4V_PYTHON=.venv/bin/python CHECK=0 QUEUE="framewise:0" EXTRA="train.max_steps=4" \
 #     DATA=data/demo bash scripts/gpu_queue.sh
@@ -17,7 +19,8 @@ t0=$(date +%s)
 OUT=${OUT:?set OUT to the folder that comes back}
 QUEUE=${QUEUE:?set QUEUE, e.g. QUEUE="cost:2 w_cost:2"}
 LIMIT_S=${LIMIT_S:-540}
-DATA=${DATA:-data/demo}
+export PRESET=${PRESET:-demo}
+DATA=${DATA:-data/$PRESET}
 RUNS=${RUNS:-runs/gpu}
 export W4V_PYTHON=${W4V_PYTHON:-python3}
 export PYTHONPATH=$PWD/src${PYTHONPATH:+:$PYTHONPATH}
@@ -32,7 +35,7 @@ left() { echo $(( LIMIT_S - ($(date +%s) - t0) )); }
   "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"
 } > "$logs/machine.txt" 2>&1
 if [ ! -d "$DATA/train" ]; then
-  "$PY" -m world4v2x.cli -q simulate --out "$DATA" --preset demo --seed 0 --workers "$cores" > "$logs/simulate.log" 2>&1 \
+  "$PY" -m world4v2x.cli -q simulate --out "$DATA" --preset "$PRESET" --seed 0 --workers "$cores" > "$logs/simulate.log" 2>&1 \
     || { echo "simulate failed: $logs/simulate.log"; tail -5 "$logs/simulate.log"; }
 fi
 # the binary cache: 5 min single-process on 2 busy CPU cores; the loader's workers read the PCDs

@@ -6,6 +6,9 @@
 # short by MINUTES (per call) is resumed from its latest.pt by the next call; a finished row is
 # exported to OUT/<row>_s<SEED>/<row>.pt and skipped afterwards.
 #   ROWS="attfuse cost" SEED=0 MINUTES=60 bash scripts/train_rows.sh
+# PRESET=urban: the same recipe on the urban data with the ground truth that remembers (configs
+# urban_<row>.yaml, world4v2x the config urban; DATA data/urban, OUT runs/urban):
+#   PRESET=urban ROWS="world4v2x framewise attfuse" SEED=0 bash scripts/train_rows.sh
 # W4V_PYTHON: an interpreter that already has torch and this package's needs (a CUDA machine's
 # python3, with PYTHONPATH=src): used instead of the set-up's .venv. EXTRA: more key=value overrides
 # for a new run (say train.num_workers=8 where there are cores to spare).
@@ -19,12 +22,19 @@ else
   PY=.venv/bin/python
   W=".venv/bin/world4v2x -q"
 fi
-ROWS=${ROWS:-"attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention"}
+PRESET=${PRESET:-demo}
+case "$PRESET" in
+  demo) rows="attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention"
+        out=runs/table1 ;;
+  urban) rows="world4v2x framewise attfuse"; out=runs/urban ;;
+  *) echo "error: PRESET=$PRESET: expected demo or urban" >&2; exit 2 ;;
+esac
+ROWS=${ROWS:-$rows}
 SEED=${SEED:-0}
 FT=${FT:-8}
 START=${START:-checkpoints/demo/framewise_coarse.pt}
-OUT=${OUT:-runs/table1}
-DATA=${DATA:-data/demo}
+OUT=${OUT:-$out}
+DATA=${DATA:-data/$PRESET}
 MINUTES=${MINUTES:-}
 EXTRA=${EXTRA:-}
 budget=(); [ -n "$MINUTES" ] && budget=(--max-minutes "$MINUTES")
@@ -38,10 +48,11 @@ PY
 }
 mkdir -p "$OUT"
 for name in $ROWS; do
-  cfg=demo_$name; [ "$name" = world4v2x ] && cfg=demo
+  cfg=${PRESET}_$name; [ "$name" = world4v2x ] && cfg=$PRESET
   # this checkout's own file: the package may be installed (editable) from another checkout,
   # whose configs a bare name would resolve to
   cfg=src/world4v2x/configs/$cfg.yaml
+  [ -f "$cfg" ] || { echo "error: row $name: no config $cfg for PRESET=$PRESET" >&2; exit 2; }
   run="$OUT/${name}_s$SEED"
   [ -f "$run/$name.pt" ] && { echo "$name seed $SEED: done ($run/$name.pt)"; continue; }
   # the recipe is the preset's grid: a config still based on a coarse file would train another row

@@ -27,6 +27,24 @@ def test_shipped_configs_load_and_derive_sizes():
         assert {k: v for k, v in fd.items() if k != "name"} == {k: v for k, v in bd.items() if k != "name"}
 
 
+def test_each_urban_row_is_its_demo_row_on_the_urban_data_with_the_ground_truth_that_remembers():
+    """The urban trainings compare the Table 1 models themselves: an urban config may differ from
+    its demo row only in its name and the data block of urban.yaml (root, gt, recent_frames)."""
+    from pathlib import Path
+
+    names = sorted(p.stem for p in Path(CONFIG_DIR).glob("urban*.yaml"))
+    assert {"urban", "urban_framewise", "urban_attfuse"} <= set(names)
+    for name in names:
+        u = config_to_dict(load_config(name))
+        d = config_to_dict(load_config("demo" + name[len("urban"):]))
+        assert (u["data"]["root"], u["data"]["gt"], u["data"]["recent_frames"]) == ("data/urban", "recent", 20), name
+        for c in (u, d):
+            c.pop("name")
+            for k in ("root", "gt", "recent_frames"):
+                c["data"].pop(k)
+        assert u == d, name
+
+
 def test_every_demo_row_has_a_config_and_its_shipped_checkpoint_loads():
     """Each row of the main job resolves to a config, and every shipped checkpoint builds its model
     from its stored config and loads its weights strictly (no retraining needed to run the demo)."""

@@ -16,6 +16,7 @@ from .data import FrameInput, Sample, collate, prepare_frame
 from .data.dataset import frame_seed
 from .data.batch import merge_in_ego_frame, voxelize_agents
 from .engine.inference import boxes_from_output, load_trained
+from .eval.evidence import EvidenceGate
 from .geometry import relative_transform
 
 
@@ -87,10 +88,12 @@ class StreamingDetector:
         self.device = next(self.model.parameters()).device
         self._last_pose = None
         self._frame = 0
+        self.gate = EvidenceGate(self.cfg)  # post.evidence_frames > 0: the evidence gate's window
 
     def reset(self) -> None:
         """Forget the memory (scene start)."""
         self.model.reset()
+        self.gate.reset()
         self._last_pose = None
         self._frame = 0
 
@@ -98,9 +101,10 @@ class StreamingDetector:
     def detect(self, frame: FrameInput | Sample):
         """A frame from the data layer (``Sample`` or voxelised ``FrameInput``) -> (boxes, scores)."""
         fin = prepare_frame(frame, self.cfg) if isinstance(frame, Sample) else frame
-        out = self.model.step(collate([fin]).to(self.device))
+        batch = collate([fin]).to(self.device)
+        out = self.model.step(batch)
         self.last_output = out
-        (boxes, scores), = boxes_from_output(out, self.model, self.cfg)
+        (boxes, scores), = boxes_from_output(out, self.model, self.cfg, self.gate, batch)
         return boxes, scores
 
     def detect_arrays(self, points: list, poses: list, is_rsu: list | None = None, scene: str = "live"):

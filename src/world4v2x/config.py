@@ -263,6 +263,12 @@ class PostConfig:
     nms_pre: int = 1000
     max_detections: int = 100
     max_box_size: float = 6.0
+    # the evidence gate (eval/evidence.py): a detection is kept only where some member agent got a
+    # LiDAR return at car height (ego-frame z within evidence_z) within evidence_dilation metres
+    # of its footprint during the last evidence_frames frames; 0 frames: off
+    evidence_frames: int = 0
+    evidence_dilation: float = 0.8
+    evidence_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
 
 
 @dataclass
@@ -385,6 +391,9 @@ class Config:
             raise ConfigError(f"{where}: data.max_agents must be >= 1")
         if d.clip_length < 1:
             raise ConfigError(f"{where}: data.clip_length must be >= 1")
+        z = self.post.evidence_z
+        if len(z) != 2 or not z[0] < z[1]:
+            raise ConfigError(f"{where}: post.evidence_z must be [low, high] with low < high (ego-frame metres), got {z}")
 
 
     # (key, lowest, highest, lowest included): every numeric value is also checked to be finite
@@ -411,6 +420,7 @@ class Config:
         ("loss.size_weight", 0.0, None, True), ("loss.rot_weight", 0.0, None, True),
         ("post.score_threshold", 0.0, 1.0, True), ("post.nms_iou", 0.0, 1.0, True), ("post.nms_pre", 1, None, True),
         ("post.max_detections", 1, None, True), ("post.max_box_size", 0.0, None, False),
+        ("post.evidence_frames", 0, None, True), ("post.evidence_dilation", 0.0, None, True),
         ("train.lr", 0.0, None, False), ("train.weight_decay", 0.0, None, True), ("train.batch_size", 1, None, True),
         ("train.epochs", 1, None, True), ("train.max_steps", 0, None, True), ("train.warmup_steps", 0, None, True),
         ("train.grad_clip", 0.0, None, True), ("train.num_workers", 0, None, True),

@@ -16,6 +16,7 @@ from ..geometry import relative_transform, transform_points
 from ..viz.animation import check_output, draw_frame, write_animation
 from .checkpoint import load_checkpoint
 from .evaluate import wild_for
+from ..eval.evidence import EvidenceGate
 from .inference import boxes_from_output, load_trained, trained_config
 
 log = logging.getLogger(__name__)
@@ -45,11 +46,13 @@ def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 
     dev = next(model.parameters()).device
     model.eval()
     model.reset()
+    gate = EvidenceGate(cfg)
     with torch.no_grad():
         for i in range(n):
             fin = stream[i]
-            out = model.step(collate([fin]).to(dev))
-            (boxes, scores), = boxes_from_output(out, model, cfg)
+            batch = collate([fin]).to(dev)
+            out = model.step(batch)
+            (boxes, scores), = boxes_from_output(out, model, cfg, gate, batch)
             _, t, ego = stream.items[i]
             pts, agents = _points_and_agents(base.sample(scn, t, ego, wild))
             fmaps = None

@@ -15,6 +15,7 @@ from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
 from ..eval.ghosts import ghost_rate
 from ..data.dataset import GT_CLASSES, WORLD_STATE_FILE
+from ..eval.evidence import EvidenceGate
 from .inference import boxes_from_output
 
 log = logging.getLogger(__name__)
@@ -46,17 +47,18 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
     loader = torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=num_workers,
                                          collate_fn=_identity, generator=torch.Generator().manual_seed(0))
     frames, nbytes, lat = [], [], []
+    gate = EvidenceGate(cfg)
     for fin in tqdm(loader, total=len(ds), desc=f"eval {split}/{wild.setting}", disable=not progress, leave=False):
         batch = collate([fin]).to(dev)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t0 = time.perf_counter()
         out = net.step(batch)
-        (boxes, scores), = boxes_from_output(out, net, cfg)
+        (boxes, scores), = boxes_from_output(out, net, cfg, gate, batch)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         lat.append(1000.0 * (time.perf_counter() - t0))
-        nbytes.append(frame_bytes(out.messages[0]))
+        nbytes.append(frame_bytes(out.messages[0]) + gate.bytes_per_message() * len(out.messages[0]))
         frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
                        "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
                        "agent_ids": [int(a) for a in fin.agent_ids]})

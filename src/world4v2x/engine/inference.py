@@ -10,6 +10,7 @@ import torch.nn as nn
 
 from ..config import Config, ConfigError, config_from_dict, config_to_dict, merge_dicts, parse_overrides
 from ..eval import postprocess
+from ..eval.evidence import EvidenceGate
 from ..models import build_model
 from ..precision import use_channels_last
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
@@ -86,17 +87,28 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
-def boxes_from_output(out, model, cfg: Config) -> list[tuple[np.ndarray, np.ndarray]]:
-    """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy)."""
+def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
+                      batch=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy).
+
+    ``gate``: the stream's ``EvidenceGate`` (``post.evidence_frames`` > 0), fed ``batch`` (the
+    frame's input) here, once per frame; the boxes without evidence are dropped."""
     p = cfg.post
     res = []
     net = model.module if hasattr(model, "module") else model
     raw = net.decode(out)
-    for boxes, scores in raw:
+    if gate is not None and gate.enabled:
+        if batch is None:
+            raise ValueError("boxes_from_output: an enabled evidence gate needs the frame's batch")
+        gate.observe(batch)
+    for i, (boxes, scores) in enumerate(raw):
         b, s = postprocess(
             boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),
             score_threshold=p.score_threshold, nms_iou=p.nms_iou, nms_pre=p.nms_pre,
             max_detections=p.max_detections, max_box_size=p.max_box_size, eval_range=cfg.data.eval_range,
         )
+        if gate is not None and gate.enabled:
+            k = gate.keep(i, b)
+            b, s = b[k], s[k]
         res.append((b, s))
     return res

@@ -1,0 +1,115 @@
+"""The evidence gate (``post.evidence_frames``): a detection needs a car-height return of a member
+agent on or near its footprint within the window; the window moves with the ego."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from world4v2x.config import ConfigError, load_config
+from world4v2x.eval.evidence import EvidenceGate
+
+
+def _shift(x=0.0, y=0.0, z=0.0):
+    t = np.eye(4)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
+def _batch(agent_points, to_ego, motion=None, start=False, scenario="s", ego=1):
+    """One sample; agent_points: per agent (N, 3) in its own frame; to_ego: per agent 4x4."""
+    t = max(1, max(len(p) for p in agent_points))
+    pillars, coords, counts = [], [], []
+    for j, p in enumerate(agent_points):
+        for q in np.asarray(p, np.float32).reshape(-1, 3):  # one point per pillar
+            pil = np.zeros((t, 4), np.float32)
+            pil[0, :3] = q
+            pillars.append(pil)
+            coords.append((j, 0, 0))
+            counts.append(1)
+    n = len(agent_points)
+    pair = np.tile(np.eye(4), (1, n, n, 1, 1))
+    for j, m in enumerate(to_ego):
+        pair[0, j, 0] = m
+    return SimpleNamespace(
+        pillars=torch.tensor(np.array(pillars).reshape(-1, t, 4)), pillar_coords=torch.tensor(np.array(coords).reshape(-1, 3)),
+        pillar_counts=torch.tensor(np.array(counts, np.int64)), record_len=torch.tensor([n]),
+        pairwise_t=torch.tensor(pair, dtype=torch.float32),
+        ego_motion=torch.tensor((motion if motion is not None else np.eye(4))[None], dtype=torch.float32),
+        scenario_start=torch.tensor([start]), scenario=[scenario], ego_id=[ego])
+
+
+def _box(x, y, size=0.4):
+    return np.array([[x, y, -1.0, size, size, 1.5, 0.0]])
+
+
+def _gate(frames=2, dilation=0.8):
+    return EvidenceGate(load_config("demo", [f"post.evidence_frames={frames}", f"post.evidence_dilation={dilation}"]))
+
+
+def test_a_detection_is_kept_only_near_a_car_height_return_of_a_member_agent():
+    gate = _gate()
+    # (coordinates clear of the edges of the demo grid's 0.8 m cells) the ego sees a ground return
+    # only; agent 2 (20 m ahead) a car-height return at (10.2, 5) in the ego frame; a roadside
+    # unit 2.6 m higher one at (-19.8, 8.2)
+    ego = [[0.2, -5.0, -1.9]]
+    cav = [[-9.8, 5.0, -1.0]]
+    rsu = [[0.2, 8.2, -3.6]]
+    gate.observe(_batch([ego, cav, rsu], [np.eye(4), _shift(20.0), _shift(-20.0, 0.0, 2.6)], start=True))
+    assert gate.keep(0, _box(10.2, 5.0))[0] and gate.keep(0, _box(-19.8, 8.2))[0]
+    assert not gate.keep(0, _box(0.2, -5.0))[0]  # the ground is no evidence
+    assert gate.keep(0, _box(10.8, 5.0))[0]  # within the dilation (0.8 m: one cell)
+    assert not gate.keep(0, _box(12.6, 5.0))[0]  # beyond it
+    # a long box whose footprint reaches the return keeps it although its centre is 2 m away
+    assert gate.keep(0, np.array([[12.2, 5.0, -1.0, 4.5, 1.8, 1.5, 0.0]]))[0]
+    assert gate.keep(0, np.zeros((0, 7))).shape == (0,)
+
+
+def test_the_window_moves_with_the_ego_and_forgets_after_its_frames_or_at_a_scenario_start():
+    gate = _gate(frames=2)
+    gate.observe(_batch([[[10.2, 5.0, -1.0]]], [np.eye(4)], start=True))
+    # the ego drove 2 m forward: what was at x = 10.2 is now at x = 8.2 (T(ego t-1 -> ego t))
+    gate.observe(_batch([np.zeros((0, 3))], [np.eye(4)], motion=_shift(-2.0)))
+    assert gate.keep(0, _box(8.2, 5.0))[0] and not gate.keep(0, _box(10.2, 5.0))[0]
+    gate.observe(_batch([np.zeros((0, 3))], [np.eye(4)], motion=_shift(-2.0)))
+    assert not gate.keep(0, _box(6.2, 5.0))[0]  # two frames without it: out of the window
+    longer = _gate(frames=3)
+    for k, pts in enumerate([[[10.2, 5.0, -1.0]], np.zeros((0, 3)), np.zeros((0, 3))]):
+        longer.observe(_batch([pts], [np.eye(4)], motion=_shift(-2.0), start=k == 0))
+    assert longer.keep(0, _box(6.2, 5.0))[0]
+    longer.observe(_batch([np.zeros((0, 3))], [np.eye(4)], start=True))
+    assert not longer.keep(0, _box(6.2, 5.0))[0]  # a new scenario starts with no evidence
+
+
+def test_the_gate_is_off_by_default_and_its_settings_are_checked():
+    off = EvidenceGate(load_config("demo"))
+    assert not off.enabled and off.bytes_per_message() == 0
+    off.observe(None)  # nothing is read when off
+    assert off.keep(0, _box(30.2, 0.2)).all()
+    on = _gate()
+    assert on.bytes_per_message() == 128 * 64 // 8  # one bit per 0.8 m pillar cell of the demo grid
+    with pytest.raises(ConfigError, match="post.evidence_z"):
+        load_config("demo", ["post.evidence_z=[-0.5,-1.6]"])
+    with pytest.raises(ConfigError, match="post.evidence_frames"):
+        load_config("demo", ["post.evidence_frames=-1"])
+
+
+def test_eval_with_the_gate_drops_detections_and_counts_the_occupancy_grids(tiny_data, tmp_path):
+    from world4v2x.cli import main
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.models import build_model
+
+    cfg = load_config("tiny", [f"data.root={tiny_data}"])
+    torch.manual_seed(0)
+    ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
+    res = {}  # an untrained model: its boxes lie anywhere, most with nothing under them
+    for name, extra in (("plain", []), ("gated", ["post.evidence_frames=1", "post.evidence_dilation=0"])):
+        assert main(["-q", "eval", str(ck), "--data", str(tiny_data), "--setting", "sync", "--out",
+                     str(tmp_path / name), "post.score_threshold=0.01"] + extra) == 0
+        res[name] = json.loads((tmp_path / name / "results.json").read_text())["sync"]
+    assert 0 < res["gated"]["num_pred"] < res["plain"]["num_pred"]
+    grid = EvidenceGate(load_config("tiny", ["post.evidence_frames=1"])).bytes_per_message()
+    mb = {k: r["communication"]["mean_mb_per_frame"] for k, r in res.items()}
+    assert mb["gated"] > mb["plain"] and (mb["gated"] - mb["plain"]) * 2**20 <= 4 * grid + 1e-6
