@@ -58,6 +58,7 @@ def test_a_detection_is_kept_only_near_a_car_height_return_of_a_member_agent():
     cav = [[-9.8, 5.0, -1.0]]
     rsu = [[0.2, 8.2, -3.6]]
     gate.observe(_batch([ego, cav, rsu], [np.eye(4), _shift(20.0), _shift(-20.0, 0.0, 2.6)], start=True))
+    assert gate.message_bytes(0) == 2 * gate.bytes_per_message()  # the two senders' grids
     assert gate.keep(0, _box(10.2, 5.0))[0] and gate.keep(0, _box(-19.8, 8.2))[0]
     assert not gate.keep(0, _box(0.2, -5.0))[0]  # the ground is no evidence
     assert gate.keep(0, _box(10.8, 5.0))[0]  # within the dilation (0.8 m: one cell)
@@ -87,7 +88,7 @@ def test_the_gate_is_off_by_default_and_its_settings_are_checked():
     off = EvidenceGate(load_config("demo"))
     assert not off.enabled and off.bytes_per_message() == 0
     off.observe(None)  # nothing is read when off
-    assert off.keep(0, _box(30.2, 0.2)).all()
+    assert off.keep(0, _box(30.2, 0.2)).all() and off.message_bytes(0) == 0
     on = _gate()
     assert on.bytes_per_message() == 128 * 64 // 8  # one bit per 0.8 m pillar cell of the demo grid
     with pytest.raises(ConfigError, match="post.evidence_z"):

@@ -58,7 +58,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         lat.append(1000.0 * (time.perf_counter() - t0))
-        nbytes.append(frame_bytes(out.messages[0]) + gate.bytes_per_message() * len(out.messages[0]))
+        nbytes.append(frame_bytes(out.messages[0]) + gate.message_bytes(0))
         frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
                        "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
                        "agent_ids": [int(a) for a in fin.agent_ids]})

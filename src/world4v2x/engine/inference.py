@@ -12,6 +12,7 @@ from ..config import Config, ConfigError, config_from_dict, config_to_dict, merg
 from ..eval import postprocess
 from ..eval.evidence import EvidenceGate
 from ..models import build_model
+from ..models.compositions import ego_only
 from ..precision import use_channels_last
 from .checkpoint import checkpoint_config, load_checkpoint, load_model_state
 
@@ -87,6 +88,13 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
+def _communicating(net, batch):
+    """The agents whose evidence reaches the ego: the ego alone where nothing is sent (``single``;
+    late fusion's agents send their boxes, so their occupancy grids can travel with them)."""
+    comp = getattr(net, "composition", None) or getattr(getattr(net, "model", None), "composition", None)
+    return ego_only(batch) if comp is not None and comp.ego_only and not comp.own_inference else batch
+
+
 def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
                       batch=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy).
@@ -100,7 +108,7 @@ def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
     if gate is not None and gate.enabled:
         if batch is None:
             raise ValueError("boxes_from_output: an enabled evidence gate needs the frame's batch")
-        gate.observe(batch)
+        gate.observe(_communicating(net, batch))
     for i, (boxes, scores) in enumerate(raw):
         b, s = postprocess(
             boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),

@@ -37,7 +37,8 @@ def _dilate(mask: np.ndarray, steps: int) -> np.ndarray:
 
 
 class EvidenceGate:
-    """Per stream: ``observe(batch)`` every frame, then ``keep(sample, boxes)``."""
+    """Per stream: ``observe(batch)`` every frame (the agents that communicate: the ego alone
+    for a single-agent model), then ``keep(sample, boxes)``."""
 
     def __init__(self, cfg):
         p, d = cfg.post, cfg.data
@@ -50,6 +51,7 @@ class EvidenceGate:
         self.shape = (int(round((r[4] - r[1]) / self.cell[1])), int(round((r[3] - r[0]) / self.cell[0])))  # (H, W)
         self._past: dict = {}  # sample index -> ((scenario, ego), [(N, 2) ego-frame cell centres, oldest first])
         self._maps: list = []
+        self._senders: list = []  # per sample: the agents besides the ego whose grids were used
 
     @property
     def enabled(self) -> bool:
@@ -60,7 +62,12 @@ class EvidenceGate:
         return (self.shape[0] * self.shape[1] + 7) // 8 if self.enabled else 0
 
     def reset(self) -> None:
-        self._past, self._maps = {}, []
+        self._past, self._maps, self._senders = {}, [], []
+
+    def message_bytes(self, sample: int = 0) -> int:
+        """What the occupancy grids added to this frame's messages of ``sample`` (none from an ego
+        that had every point already: early fusion's merged cloud, a single agent)."""
+        return self.bytes_per_message() * self._senders[sample] if self.enabled else 0
 
     def _cells(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) ego-frame points -> (M, 2) unique cell centres of the cells holding one."""
@@ -84,7 +91,7 @@ class EvidenceGate:
         starts = batch.scenario_start.detach().cpu().numpy()
         valid = np.arange(pillars.shape[1])[None, :] < counts[:, None]
         first = 0
-        self._maps = []
+        self._maps, self._senders = [], []
         for b, n in enumerate(batch.record_len.tolist()):
             key = (batch.scenario[b], batch.ego_id[b])
             prev_key, window = self._past.get(b, (None, []))
@@ -101,6 +108,7 @@ class EvidenceGate:
                 p = p @ t[:3, :3].T + t[:3, 3]
                 pts.append(p[(p[:, 2] >= self.z[0]) & (p[:, 2] <= self.z[1]), :2])
             first += n
+            self._senders.append(n - 1)
             window = (window + [self._cells(np.concatenate(pts) if pts else np.zeros((0, 2)))])[-self.frames:]
             self._past[b] = (key, window)
             grid = np.zeros(self.shape, bool)
