@@ -21,6 +21,7 @@ import numpy as np
 from world4v2x.config import load_config
 from world4v2x.data.dataset import CoopDataset
 from world4v2x.eval.ap import evaluate
+from world4v2x.eval.evidence import footprint_points, grid_index
 from world4v2x.eval.ghosts import frame_ghosts, ghost_counts
 from world4v2x.eval.predictions import load_predictions
 from world4v2x.geometry import relative_transform, transform_points
@@ -52,12 +53,8 @@ def free_map(origin, points, sensor_h, extent):
 
 def free_share(free, box, extent):
     """Share of the box's inner footprint (80 % of its length and width) in free cells."""
-    u, v = np.meshgrid(np.linspace(-0.4, 0.4, 9), np.linspace(-0.4, 0.4, 5))
-    lx, ly = u.ravel() * box[3], v.ravel() * box[4]
-    c, s = np.cos(box[6]), np.sin(box[6])
-    ix = ((box[0] + c * lx - s * ly - extent[0]) / CELL).astype(int)
-    iy = ((box[1] + s * lx + c * ly - extent[1]) / CELL).astype(int)
-    ok = (ix >= 0) & (ix < free.shape[1]) & (iy >= 0) & (iy < free.shape[0])
+    x, y = footprint_points(box)
+    ix, iy, ok = grid_index(x[0], y[0], extent[:2], (CELL, CELL), free.shape)
     return float(free[iy[ok], ix[ok]].mean()) if ok.any() else 0.0
 
 

@@ -114,3 +114,13 @@ def test_eval_with_the_gate_drops_detections_and_counts_the_occupancy_grids(tiny
     grid = EvidenceGate(load_config("tiny", ["post.evidence_frames=1"])).bytes_per_message()
     mb = {k: r["communication"]["mean_mb_per_frame"] for k, r in res.items()}
     assert mb["gated"] > mb["plain"] and (mb["gated"] - mb["plain"]) * 2**20 <= 4 * grid + 1e-6
+
+
+def test_footprint_samples_turn_with_the_box_and_cover_its_inner_80_percent():
+    from world4v2x.eval.evidence import footprint_points, grid_index
+    x, y = footprint_points(np.array([[10.0, -3.0, 0.0, 4.0, 2.0, 1.5, np.pi / 2]]))
+    assert x.shape == y.shape == (1, 45)
+    # turned by 90 degrees: the length (4 m, 80 % = 3.2 m) lies along y, the width along x
+    np.testing.assert_allclose([y.min(), y.max(), x.min(), x.max()], [-4.6, -1.4, 9.2, 10.8], atol=1e-9)
+    ix, iy, ok = grid_index(np.array([-0.1, 0.1, 3.9, 4.1]), np.array([0.5, 0.5, 0.5, 0.5]), (0.0, 0.0), (1.0, 1.0), (2, 4))
+    assert ix.tolist() == [-1, 0, 3, 4] and ok.tolist() == [False, True, True, False]

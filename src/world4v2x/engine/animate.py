@@ -12,11 +12,11 @@ import torch
 
 from ..data import CoopDataset, StreamDataset, collate
 from ..data.dataset import GT_CLASSES, DatasetError
+from ..eval.evidence import EvidenceGate
 from ..geometry import relative_transform, transform_points
 from ..viz.animation import check_output, draw_frame, write_animation
 from .checkpoint import load_checkpoint
 from .evaluate import wild_for
-from ..eval.evidence import EvidenceGate
 from .inference import boxes_from_output, load_trained, trained_config
 
 log = logging.getLogger(__name__)

@@ -24,6 +24,22 @@ import numpy as np
 _U, _V = (g.ravel() for g in np.meshgrid(np.linspace(-0.4, 0.4, 9), np.linspace(-0.4, 0.4, 5)))
 
 
+def footprint_points(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 7) boxes -> x, y (N, 45): the footprint samples of each box in the boxes' frame."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    c, s = np.cos(b[:, 6:7]), np.sin(b[:, 6:7])
+    lx, ly = _U[None] * b[:, 3:4], _V[None] * b[:, 4:5]
+    return b[:, 0:1] + c * lx - s * ly, b[:, 1:2] + s * lx + c * ly
+
+
+def grid_index(x: np.ndarray, y: np.ndarray, origin, cell, shape):
+    """Points -> (ix, iy, ok): their cells on a grid of ``shape`` (H, W) with its corner at
+    ``origin`` and cells of ``cell`` metres, and whether each lies on it."""
+    ix = np.floor((x - origin[0]) / cell[0]).astype(np.int64)
+    iy = np.floor((y - origin[1]) / cell[1]).astype(np.int64)
+    return ix, iy, (ix >= 0) & (ix < shape[1]) & (iy >= 0) & (iy < shape[0])
+
+
 def _dilate(mask: np.ndarray, steps: int) -> np.ndarray:
     """``steps`` rounds of 4-neighbour dilation (a diamond of radius ``steps`` cells)."""
     for _ in range(steps):
@@ -71,9 +87,7 @@ class EvidenceGate:
 
     def _cells(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) ego-frame points -> (M, 2) unique cell centres of the cells holding one."""
-        ix = np.floor((xy[:, 0] - self.origin[0]) / self.cell[0]).astype(np.int64)
-        iy = np.floor((xy[:, 1] - self.origin[1]) / self.cell[1]).astype(np.int64)
-        ok = (ix >= 0) & (ix < self.shape[1]) & (iy >= 0) & (iy < self.shape[0])
+        ix, iy, ok = grid_index(xy[:, 0], xy[:, 1], self.origin, self.cell, self.shape)
         idx = np.unique(iy[ok] * self.shape[1] + ix[ok])
         return np.stack([self.origin[0] + (idx % self.shape[1] + 0.5) * self.cell[0],
                          self.origin[1] + (idx // self.shape[1] + 0.5) * self.cell[1]], axis=1)
@@ -114,9 +128,7 @@ class EvidenceGate:
             grid = np.zeros(self.shape, bool)
             if window:
                 c = np.concatenate(window)
-                ix = np.floor((c[:, 0] - self.origin[0]) / self.cell[0]).astype(np.int64)
-                iy = np.floor((c[:, 1] - self.origin[1]) / self.cell[1]).astype(np.int64)
-                ok = (ix >= 0) & (ix < self.shape[1]) & (iy >= 0) & (iy < self.shape[0])
+                ix, iy, ok = grid_index(c[:, 0], c[:, 1], self.origin, self.cell, self.shape)
                 grid[iy[ok], ix[ok]] = True
             self._maps.append(_dilate(grid, self.steps))
 
@@ -129,11 +141,7 @@ class EvidenceGate:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
         if not self.enabled or not len(b):
             return np.ones(len(b), bool)
-        c, s = np.cos(b[:, 6:7]), np.sin(b[:, 6:7])
-        lx, ly = _U[None] * b[:, 3:4], _V[None] * b[:, 4:5]
-        ix = np.floor((b[:, 0:1] + c * lx - s * ly - self.origin[0]) / self.cell[0]).astype(np.int64)
-        iy = np.floor((b[:, 1:2] + s * lx + c * ly - self.origin[1]) / self.cell[1]).astype(np.int64)
-        ok = (ix >= 0) & (ix < self.shape[1]) & (iy >= 0) & (iy < self.shape[0])
+        ix, iy, ok = grid_index(*footprint_points(b), self.origin, self.cell, self.shape)
         hit = np.zeros(ix.shape, bool)
         hit[ok] = self._maps[sample][iy[ok], ix[ok]]
         return hit.any(axis=1)
