@@ -124,3 +124,40 @@ def test_footprint_samples_turn_with_the_box_and_cover_its_inner_80_percent():
     np.testing.assert_allclose([y.min(), y.max(), x.min(), x.max()], [-4.6, -1.4, 9.2, 10.8], atol=1e-9)
     ix, iy, ok = grid_index(np.array([-0.1, 0.1, 3.9, 4.1]), np.array([0.5, 0.5, 0.5, 0.5]), (0.0, 0.0), (1.0, 1.0), (2, 4))
     assert ix.tolist() == [-1, 0, 3, 4] and ok.tolist() == [False, True, True, False]
+
+
+def test_evidence_memory_clears_the_memory_where_the_gate_finds_nothing(tiny_data):
+    from world4v2x.data import CoopDataset, StreamDataset, collate
+    from world4v2x.engine.inference import boxes_from_output, forget_unobserved
+    from world4v2x.models import build_model
+
+    with pytest.raises(ConfigError, match="post.evidence_memory"):
+        load_config("tiny", ["post.evidence_memory=true"])
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "post.evidence_frames=2", "post.evidence_memory=true"])
+    torch.manual_seed(0)
+    net = build_model(cfg).eval()
+    net.reset()
+    stream = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild, max_frames=2)
+    gate = EvidenceGate(cfg)
+    with torch.no_grad():
+        for k in range(2):
+            batch = collate([stream[k]])
+            out = net.step(batch)
+            before = [h.clone() for h in out.state.hidden] + [out.state.recon.clone()]
+            boxes_from_output(out, net, cfg, gate, batch)
+    after = list(net._state.hidden) + [net._state.recon]
+    h, w = after[0].shape[-2:]
+    ev = torch.from_numpy(gate.evidence_map(0))[None, None].float()
+    keep = torch.nn.functional.adaptive_max_pool2d(ev, (h, w))[0, 0].bool()
+    assert 0 < int(keep.sum()) < keep.numel()  # some cells with evidence, some without
+    for b, a in zip(before, after):
+        assert (a[..., ~keep] == 0).all()  # forgotten where nothing was seen
+        assert torch.equal(a[..., keep], b[..., keep]) and (b[..., ~keep] != 0).any()  # kept elsewhere
+    # a frame-wise model has no memory to clear; a backend that hides its memory is refused
+    frame_wise = build_model(load_config("tiny", [f"data.root={tiny_data}", "model.tce.enabled=false",
+                                                  "model.cdr.enabled=false"])).eval()
+    with torch.no_grad():
+        frame_wise.step(collate([stream[0]]))
+    assert forget_unobserved(frame_wise, gate) == 0
+    with pytest.raises(ValueError, match="torch backend"):
+        forget_unobserved(SimpleNamespace(stateful=True), gate)

@@ -78,6 +78,33 @@ def test_fully_hidden_vehicle_gets_no_hits():
     np.testing.assert_allclose(ground * dirs[:, 2], -1.9, atol=1e-9)
 
 
+def test_directional_roadside_lidar_faces_its_intersection(tmp_path):
+    p = PRESETS["tiny"]
+    with pytest.raises(ValueError, match="azimuth_fov"):
+        dataclasses.replace(p.rsu_lidar, azimuth_fov=0.0)
+    directional = dataclasses.replace(p, rsu_lidar=dataclasses.replace(p.rsu_lidar, azimuth_fov=100.0))
+    simulate_scenario(directional, tmp_path / "d", "test", 0, 11, 2)
+    simulate_scenario(p, tmp_path / "s", "test", 0, 11, 2)
+    (scn,) = index_split(tmp_path / "d", "test")
+    (spin,) = index_split(tmp_path / "s", "test")
+    protocol = yaml.safe_load((scn.path / "data_protocol.yaml").read_text())
+    assert scn.rsus and protocol["simulator"]["rsu_lidar"]["azimuth_fov"] == 100.0
+    cross = protocol["world"]["cross_roads_x"]
+    for r in scn.rsus:
+        meta = load_meta(scn.frame_path(r, 0, ".yaml"))
+        x, y, _, _, yaw, _ = meta["lidar_pose"]
+        cx = min(cross, key=lambda c: abs(c - x))
+        # the sensor's x axis points at the centre of its intersection
+        assert np.isclose(np.radians(yaw), np.arctan2(-y, cx - x), atol=1e-5)
+        pts = load_points(scn.frame_path(r, 0, ".pcd"))
+        az = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
+        assert len(pts) > 500 and np.abs(az).max() <= 50.0 + 1e-3
+        full = load_points(spin.frame_path(r, 0, ".pcd"))
+        assert len(pts) < 0.5 * len(full)  # the spinning one sees all around
+    for a in scn.cavs:  # the vehicles' LiDARs are untouched
+        assert scn.frame_path(a, 0, ".pcd").read_bytes() == spin.frame_path(a, 0, ".pcd").read_bytes()
+
+
 def test_determinism(tmp_path):
     simulate_scenario(PRESETS["tiny"], tmp_path / "a", "test", 0, 11, 2)
     simulate_scenario(PRESETS["tiny"], tmp_path / "b", "test", 0, 11, 2)

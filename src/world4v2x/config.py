@@ -269,6 +269,10 @@ class PostConfig:
     evidence_frames: int = 0
     evidence_dilation: float = 0.8
     evidence_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
+    # and the memory (TCE's hidden state and fed-back map) cleared where the gate finds no
+    # evidence: a belief with no return behind it for evidence_frames frames is forgotten, not
+    # only hidden from the output (needs evidence_frames > 0)
+    evidence_memory: bool = False
 
 
 @dataclass
@@ -394,6 +398,9 @@ class Config:
         z = self.post.evidence_z
         if len(z) != 2 or not z[0] < z[1]:
             raise ConfigError(f"{where}: post.evidence_z must be [low, high] with low < high (ego-frame metres), got {z}")
+        if self.post.evidence_memory and self.post.evidence_frames <= 0:
+            raise ConfigError(f"{where}: post.evidence_memory clears the memory where the evidence gate finds nothing; "
+                              f"it needs post.evidence_frames > 0, got {self.post.evidence_frames}")
 
 
     # (key, lowest, highest, lowest included): every numeric value is also checked to be finite

@@ -125,6 +125,11 @@ class OnnxRuntimeModel:
     def stateful(self) -> bool:
         return self.model.stateful
 
+    @property
+    def composition(self):
+        """The torch model's composition: which agents enter, what they send."""
+        return self.model.composition
+
     def reset(self) -> None:
         self._memory, self._key = None, None
 
@@ -136,7 +141,7 @@ class OnnxRuntimeModel:
     def step(self, batch) -> ModelOutput:
         if batch.batch_size != 1:
             raise ValueError(f"the ONNX Runtime backend streams one sample per step, got a batch of {batch.batch_size}")
-        batch = self.model.composition.agents(batch)
+        batch = self.composition.agents(batch)
         batch = batch.to("cpu")
         n = int(batch.record_len[0])
         xs, ms, agent_ms = [], [], []
@@ -166,7 +171,7 @@ class OnnxRuntimeModel:
         is_ego = torch.zeros(n, dtype=torch.bool)
         is_ego[0] = True
         per_row = self.model.comm(torch.from_numpy(x), torch.from_numpy(m), is_ego, None).messages
-        messages = self.model.composition.messages(batch, per_row)
+        messages = self.composition.messages(batch, per_row)
         return ModelOutput({}, None, None, None, None, messages, None, None, [(boxes, scores)])
 
     def decode(self, out: ModelOutput) -> list:

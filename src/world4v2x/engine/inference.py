@@ -91,8 +91,29 @@ def default_device() -> torch.device:
 def _communicating(net, batch):
     """The agents whose evidence reaches the ego: the ego alone where nothing is sent (``single``;
     late fusion's agents send their boxes, so their occupancy grids can travel with them)."""
-    comp = getattr(net, "composition", None) or getattr(getattr(net, "model", None), "composition", None)
+    comp = getattr(net, "composition", None)  # a World4V2X or its ONNX Runtime backend
     return ego_only(batch) if comp is not None and comp.ego_only and not comp.own_inference else batch
+
+
+def forget_unobserved(net, gate: EvidenceGate) -> int:
+    """``post.evidence_memory``: clears the carried memory (TCE's hidden state and fed-back map,
+    ego frame of this frame) in the cells where ``gate`` found no evidence in its window, so that
+    the next frame starts there from an empty memory. Returns the cells cleared (all samples)."""
+    if not hasattr(net, "_state"):
+        raise ValueError("post.evidence_memory: this backend does not expose its memory (the ONNX Runtime "
+                         "backend keeps its own); evaluate the checkpoint with the torch backend")
+    state = net._state
+    if state is None or not state.hidden:
+        return 0  # no TCE memory to clear (a frame-wise model, or history fusion only)
+    h, w = state.hidden[0].shape[-2:]
+    ev = torch.from_numpy(np.stack([gate.evidence_map(i) for i in range(len(state.keys))])).to(state.hidden[0].device)
+    # the pillar grid onto the memory's grid: a memory cell keeps where any of its pillar cells has evidence
+    keep = torch.nn.functional.adaptive_max_pool2d(ev[:, None].float(), (h, w))
+    for t in state.hidden:
+        t.mul_(keep.to(t.dtype))
+    if state.recon is not None:
+        state.recon.mul_(keep.to(state.recon.dtype))
+    return int((keep == 0).sum())
 
 
 def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
@@ -109,6 +130,8 @@ def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
         if batch is None:
             raise ValueError("boxes_from_output: an enabled evidence gate needs the frame's batch")
         gate.observe(_communicating(net, batch))
+        if p.evidence_memory:
+            forget_unobserved(net, gate)
     for i, (boxes, scores) in enumerate(raw):
         b, s = postprocess(
             boxes.detach().cpu().double().numpy(), scores.detach().cpu().double().numpy(),

@@ -24,6 +24,19 @@ class LidarSpec:
     dropout: float = 0.05  # fraction of returns lost everywhere
     patch_dropout: float = 0.6  # fraction lost inside a degraded-sensing patch
     patch_noise: float = 0.15  # extra range noise inside a patch
+    # horizontal field of view in degrees, centred on the sensor's x axis: 360 for a spinning
+    # LiDAR, about 100 for the directional roadside LiDARs of DAIR-V2X / V2X-Seq
+    azimuth_fov: float = 360.0
+
+    def __post_init__(self):
+        if not 0.0 < self.azimuth_fov <= 360.0:
+            raise ValueError(f"LidarSpec.azimuth_fov: expected degrees in (0, 360], got {self.azimuth_fov}")
+
+    def in_fov(self, dirs: np.ndarray) -> np.ndarray:
+        """Which of ``dirs`` (..., 3) lie inside the horizontal field of view."""
+        if self.azimuth_fov >= 360.0:
+            return np.ones(dirs.shape[:-1], dtype=bool)
+        return np.abs(np.degrees(np.arctan2(dirs[..., 1], dirs[..., 0]))) <= self.azimuth_fov / 2
 
     def directions(self) -> np.ndarray:
         el = np.radians(np.linspace(self.fov_up, self.fov_down, self.channels))

@@ -144,6 +144,12 @@ def _agent_boxes(tr: Traffic, town, extra: np.ndarray):
     return b, ids
 
 
+def _nearest(values, x: float) -> float:
+    """The element of ``values`` nearest to ``x`` (an RSU's intersection among the crossings)."""
+    v = np.asarray(values, dtype=float)
+    return float(v[np.argmin(np.abs(v - x))])
+
+
 def _to_sensor(boxes: np.ndarray, sx, sy, syaw) -> np.ndarray:
     c, s = np.cos(syaw), np.sin(syaw)
     dx, dy = boxes[:, 0] - sx, boxes[:, 1] - sy
@@ -177,6 +183,9 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
     n_rsu = int(rng.integers(preset.rsus[0], preset.rsus[1] + 1)) if town.rsu_spots else 0
     spots = [town.rsu_spots[i] for i in rng.permutation(len(town.rsu_spots))[:n_rsu]]
     rsu_ids = [-(j + 1) for j in range(len(spots))]
+    # a spinning roadside LiDAR keeps yaw 0; a directional one faces the centre of its intersection
+    directional = preset.rsu_lidar.azimuth_fov < 360.0
+    facing = [float(np.arctan2(0.0 - y, _nearest(town.cross_x, x) - x)) if directional else 0.0 for x, y in spots]
     poles = np.array([[x, y, RSU_LIDAR_HEIGHT / 2 - 0.3, 0.3, 0.3, RSU_LIDAR_HEIGHT - 0.6, 0.0] for x, y in spots]).reshape(-1, 7)
 
     name = _scenario_name(split, k, seed)
@@ -206,14 +215,14 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
         hits_now: dict = {}
         sensors = [(int(tr.ids[i]), tr.x[i], tr.y[i], tr.yaw[i], CAV_LIDAR_HEIGHT, preset.lidar, dirs_cav, False, i)
                    for i in cavs]
-        sensors += [(rid, x, y, 0.0, RSU_LIDAR_HEIGHT, preset.rsu_lidar, dirs_rsu, True, None)
-                    for rid, (x, y) in zip(rsu_ids, spots)]
+        sensors += [(rid, x, y, yaw, RSU_LIDAR_HEIGHT, preset.rsu_lidar, dirs_rsu, True, None)
+                    for rid, (x, y), yaw in zip(rsu_ids, spots, facing)]
         for aid, sx, sy, syaw, h, spec, dirs, is_rsu, vi in sensors:
             g = np.random.default_rng([seed, k, f, aid + 2**31])
             local = _to_sensor(boxes, sx, sy, syaw)
             local[:, 2] -= h  # box centres relative to the sensor height
             depth, hit = cast(spec, dirs, h, local, ids)
-            ok = np.isfinite(depth)
+            ok = np.isfinite(depth) & spec.in_fov(dirs)
             pts_dir = dirs[ok]
             dd = depth[ok]
             hid = hit[ok]
