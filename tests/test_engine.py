@@ -26,10 +26,12 @@ def test_lr_schedule():
     assert get_lr(10, 100, c) == pytest.approx(1e-3) and get_lr(100, 100, c) == pytest.approx(5e-5)
 
 
-def test_resume_is_exact(tiny_data, tmp_path):
-    cfg = _cfg(tiny_data)
+def _two_halves_equal_one_run(cfg, tmp_path) -> dict:
+    """Trains 2 steps, resumes to the 4th, trains 4 in one go; the weights must be equal. Returns
+    the halfway checkpoint."""
     train(cfg, tmp_path / "a", progress=False, max_steps=2, validate=False)
-    assert load_checkpoint(tmp_path / "a" / "latest.pt")["step"] == 2
+    half = load_checkpoint(tmp_path / "a" / "latest.pt")
+    assert half["step"] == 2
     train(cfg, tmp_path / "a", resume=str(tmp_path / "a"), progress=False, validate=False)
     train(cfg, tmp_path / "b", progress=False, validate=False)
     a = load_checkpoint(tmp_path / "a" / "latest.pt")
@@ -37,6 +39,11 @@ def test_resume_is_exact(tiny_data, tmp_path):
     assert a["step"] == b["step"] == 4
     for k in b["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], atol=0, rtol=0, msg=k)
+    return half
+
+
+def test_resume_is_exact(tiny_data, tmp_path):
+    _two_halves_equal_one_run(_cfg(tiny_data), tmp_path)
     assert (tmp_path / "a" / "config.yaml").is_file() and any((tmp_path / "a" / "tb").iterdir())
 
 
@@ -260,3 +267,9 @@ def test_each_row_is_compared_with_the_world4v2x_row_of_its_own_grid():
     # without the coarse World4V2X row a 1.6 m row has no reference (never one of another grid)
     del results["world4v2x_coarse"]
     assert world4v2x_reference("v2xvit", results) is None
+
+
+def test_streaming_training_resumes_exactly_with_its_carried_memory(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data, "train.burn_in_frames=0", "train.carry_memory=true", "train.ckpt_every=1")
+    half = _two_halves_equal_one_run(cfg, tmp_path)
+    assert half["extra"]["carried_memory"]["hidden"]  # the lanes' memory is kept

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from world4v2x.config import load_config
+from world4v2x.config import ConfigError, load_config
 from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
 from world4v2x.engine.train import ClipObjective, burn_in_frames
 from world4v2x.eval import frame_bytes
@@ -365,3 +365,68 @@ def test_the_memory_feeds_back_f_or_the_fused_map(tiny_cfg, clip_steps):
     torch.testing.assert_close(out_f.recon, out.recon)  # the first frame is the same
     torch.testing.assert_close(out_f.state.recon, out_f.x_hat)
     assert not torch.allclose(fused(clip_steps[1], out_f.state).maps["heatmap"], refined(clip_steps[1], out.state).maps["heatmap"])
+
+
+def test_lanes_walk_their_scenarios_clip_after_clip(tiny_cfg):
+    """train.carry_memory: each lane's clips follow each other (the next starts where the last
+    ended, one ego per visit), a scenario start only at frame 0, every scenario in every pass."""
+    from world4v2x.data import LaneClipDataset
+
+    base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=0", "train.carry_memory=true"])
+    L = cfg.data.clip_length
+    per_pass = sum(len(s) // L for s in base.scenarios)
+    ds = LaneClipDataset(base, cfg, lanes=2, steps=2 * per_pass + 1)
+    assert len(ds) == 2 * (2 * per_pass + 1)
+    for lane in range(2):
+        plan = ds.plan[lane]
+        assert {s.name for s, _, _ in plan[:per_pass]} == {s.name for s in base.scenarios}
+        for (s0, t0, e0), (s1, t1, e1) in zip(plan, plan[1:]):
+            assert (s1 is s0 and t1 == t0 + L and e1 == e0) or t1 == 0
+        frames = ds[per_pass * 2 + lane]  # the lane's first clip of its second pass
+        assert [f.frame for f in frames] == list(range(L)) and [f.scenario_start for f in frames] == [True] + [False] * (L - 1)
+        frames = ds[1 * 2 + lane]
+        assert not frames[0].scenario_start and frames[0].frame == plan[1][1] > 0
+    assert ds.plan[0] != ds.plan[1]  # each lane in its own order
+    with pytest.raises(ConfigError, match="train.carry_memory"):
+        load_config("tiny", ["train.burn_in_frames=2", "train.carry_memory=true"])
+
+
+def test_carried_memory_goes_from_clip_to_clip(tiny_cfg):
+    """ClipObjective with train.carry_memory: a clip starts from state_in and leaves its last
+    memory, detached, in state_out; a frame-wise model carries nothing."""
+    from world4v2x.data import LaneClipDataset
+    from world4v2x.engine.train import carries_memory
+
+    base = CoopDataset(tiny_cfg.data, tiny_cfg.wild, "train")
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=0", "train.carry_memory=true"])
+    ds = LaneClipDataset(base, cfg, lanes=1, steps=2)
+    assert ds.plan[0][1][1] == cfg.data.clip_length  # the second clip goes on from the first
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    obj = ClipObjective(model, cfg)
+    first, second = collate_clips([ds[0]]), collate_clips([ds[1]])
+    torch.manual_seed(1)
+    obj(first)
+    carried = obj.state_out
+    assert carried is not None and not any(h.requires_grad for h in carried.hidden)
+    obj.state_in = carried
+    torch.manual_seed(2)
+    got = obj(second)["total"].detach()
+    torch.manual_seed(2)
+    want = ClipObjective(model, load_config("tiny", [f"data.root={tiny_cfg.data.root}"]))._clip_from(second, carried)["total"]
+    torch.testing.assert_close(got, want.detach())
+    obj.state_in = None
+    torch.manual_seed(2)
+    assert not torch.allclose(obj(second)["total"].detach(), got)  # the carried memory changes the loss
+    # kept in a checkpoint as plain tensors, read back as it was
+    from world4v2x.models.outputs import WorldState
+    back = WorldState.from_dict(carried.to_dict())
+    assert back.keys == carried.keys and all(torch.equal(a, b) for a, b in zip(back.hidden, carried.hidden))
+    frame_wise = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "train.burn_in_frames=0", "train.carry_memory=true",
+                                      "model.tce.enabled=false", "model.cdr.enabled=false"])
+    fw = build_model(frame_wise)
+    assert not carries_memory(frame_wise, fw) and carries_memory(cfg, model)
+    fobj = ClipObjective(fw, frame_wise)
+    fobj(first)
+    assert fobj.state_out is None

@@ -302,6 +302,13 @@ class TrainConfig:
     # fewer, the memory then starts empty at frame 0 as in the test stream); models without a
     # memory skip them. 0: every clip starts from an empty memory
     burn_in_frames: int = 0
+    # streaming training (the memory carried from one step to the next): each of the batch's clips
+    # is a lane that walks through its scenario clip after clip (L consecutive frames, the next
+    # clip starting where the last ended; data.clip_stride is not used), one CAV ego per pass, and
+    # each clip starts from the memory (detached) the lane's last clip ended with, so training
+    # meets memories as old as the scenario, as the test stream does; a lane's next scenario starts
+    # empty. Replaces the burn-in (needs burn_in_frames 0); models without a memory ignore it
+    carry_memory: bool = False
 
 
 @dataclass
@@ -398,6 +405,9 @@ class Config:
         z = self.post.evidence_z
         if len(z) != 2 or not z[0] < z[1]:
             raise ConfigError(f"{where}: post.evidence_z must be [low, high] with low < high (ego-frame metres), got {z}")
+        if self.train.carry_memory and self.train.burn_in_frames > 0:
+            raise ConfigError(f"{where}: train.carry_memory carries the memory from clip to clip, which replaces the "
+                              f"burn-in; set train.burn_in_frames=0 (got {self.train.burn_in_frames})")
         if self.post.evidence_memory and self.post.evidence_frames <= 0:
             raise ConfigError(f"{where}: post.evidence_memory clears the memory where the evidence gate finds nothing; "
                               f"it needs post.evidence_frames > 0, got {self.post.evidence_frames}")

@@ -221,6 +221,51 @@ class ClipDataset(torch.utils.data.Dataset):
         return out
 
 
+class LaneClipDataset(torch.utils.data.Dataset):
+    """Training clips for ``train.carry_memory``: ``lanes`` streams, each walking through its
+    scenarios clip after clip (L consecutive frames, the next clip starting where the last one
+    ended) with one random CAV ego per scenario visit, every lane in its own order of the
+    scenarios, pass after pass. Item ``step * lanes + lane`` is the lane's clip at that step; its
+    first frame is a scenario start only at frame 0 (the memory carried into it is the lane's)."""
+
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, lanes: int = 1, steps: int = 1):
+        self.base = base
+        self.cfg = cfg
+        self.wild = wild or base.wild
+        self.lanes = int(lanes)
+        length = cfg.data.clip_length
+        scns = [s for s in base.scenarios if len(s) >= length]
+        if not scns:
+            raise ValueError(f"{base}: no scenario has {length} frames for a training clip")
+        self.plan: list[list[tuple]] = []  # per lane, per step: (scenario, first frame, ego)
+        for lane in range(self.lanes):
+            seq, visit = [], 0
+            while len(seq) < steps:
+                g = np.random.default_rng([cfg.train.seed, lane, visit, 1729])
+                for i in g.permutation(len(scns)).tolist():
+                    ego = int(g.choice(scns[i].cavs))
+                    seq.extend((scns[i], start, ego) for start in range(0, len(scns[i]) - length + 1, length))
+                visit += 1
+            self.plan.append(seq[:steps])
+
+    def set_epoch(self, epoch: int) -> None:
+        """The plan is one sequence over the whole training: nothing changes per epoch."""
+
+    def __len__(self) -> int:
+        return self.lanes * len(self.plan[0])
+
+    def __getitem__(self, i: int) -> list[FrameInput]:
+        step, lane = divmod(int(i), self.lanes)
+        scn, start, ego = self.plan[lane][step]
+        g = np.random.default_rng([self.cfg.train.seed, lane, step])
+        out = []
+        for t in range(start, start + self.cfg.data.clip_length):
+            s = self.base.sample(scn, t, ego, self.wild)
+            s.scenario_start = t == 0
+            out.append(prepare_frame(s, self.cfg, g))
+        return out
+
+
 class StreamDataset(torch.utils.data.Dataset):
     """Every frame of a split in streaming order with the fixed ego (the evaluation order)."""
 

@@ -17,8 +17,9 @@ import torch
 import torch.nn as nn
 
 from ..config import Config, save_config
-from ..data import ClipDataset, CoopDataset, DatasetError, collate_clips
+from ..data import ClipDataset, CoopDataset, DatasetError, LaneClipDataset, collate_clips
 from ..models import build_model
+from ..models.outputs import WorldState
 from ..precision import describe as describe_precision
 from ..precision import autocast, full_precision, use_bf16
 from .checkpoint import CheckpointError, init_from_checkpoint, load_checkpoint, load_model_state, save_checkpoint
@@ -47,13 +48,24 @@ def burn_in_frames(cfg: Config, model: nn.Module) -> int:
     return cfg.train.burn_in_frames if getattr(model, "stateful", False) else 0
 
 
+def carries_memory(cfg: Config, model: nn.Module) -> bool:
+    """``train.carry_memory`` for a model with a memory (streaming training); False without one."""
+    return bool(cfg.train.carry_memory) and getattr(model, "stateful", False)
+
+
 class ClipObjective(nn.Module):
-    """Runs the model over a clip (memory carried frame to frame) and returns the mean loss."""
+    """Runs the model over a clip (memory carried frame to frame) and returns the mean loss.
+
+    Streaming training (``carries_memory``): the clip starts from ``state_in`` (the memory its
+    lane's last clip ended with; None: empty) and leaves its own last memory, detached, in
+    ``state_out`` for the lane's next clip."""
 
     def __init__(self, model: nn.Module, cfg: Config):
         super().__init__()
         self.model = model
         self.cfg = cfg
+        self.state_in: WorldState | None = None
+        self.state_out: WorldState | None = None
 
     def forward(self, steps: list) -> dict:
         cfg = self.cfg
@@ -83,6 +95,8 @@ class ClipObjective(nn.Module):
             finally:
                 net.train(was_training)
             state = state.detach()
+        elif carries_memory(self.cfg, net):
+            state = self.state_in
         return self._clip_from(steps, state, fp32)
 
     def _clip_from(self, steps: list, state, fp32=None) -> dict:
@@ -97,6 +111,7 @@ class ClipObjective(nn.Module):
                 loss = net.get_loss(out, batch)
             for k, v in loss.items():
                 terms[k] = terms.get(k, 0.0) + v / len(steps)
+        self.state_out = state.detach() if state is not None and carries_memory(self.cfg, net) else None
         return terms
 
 
@@ -182,6 +197,8 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         opt.load_state_dict(ck["optimizer"])
         step, best = ck["step"], ck["best"]
         torch.set_rng_state(ck["rng_torch"].cpu())
+        carried = (ck.get("extra") or {}).get("carried_memory")
+        objective.state_in = WorldState.from_dict(carried, device) if carried is not None else None
         log.info("resumed %s at step %d", ck["path"], step)
     runner = objective
     if world > 1:
@@ -190,15 +207,19 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     base = CoopDataset(cfg.data, cfg.wild, "train")
     base.prime_for_workers(cfg.train.num_workers)  # every epoch's worker inherits the source hashes
     burn = burn_in_frames(cfg, model)
-    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if cfg.train.async_finetune_fraction > 0 else cfg.wild,
-                             burn_in=burn)
-    async_clips = (ClipDataset(base, cfg, wild_for(cfg, "async"), burn_in=burn) if cfg.train.async_finetune_fraction > 0
-                   else None)
+    stream = carries_memory(cfg, model)
+    two = cfg.train.async_finetune_fraction > 0
+    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if two else cfg.wild, burn_in=burn)
+    async_clips = ClipDataset(base, cfg, wild_for(cfg, "async"), burn_in=burn) if two else None
     global_batch = cfg.train.batch_size * world
+    # an epoch is the random clips' count in either order, so epochs mean the same steps
     per_epoch = max(1, len(sync_clips) // global_batch)
     total = cfg.train.max_steps or cfg.train.epochs * per_epoch
     async_from = int(round(total * (1 - cfg.train.async_finetune_fraction))) if async_clips else total + 1
     stop_at = min(total, max_steps) if max_steps else total
+    if stream:  # one lane per clip of the global batch; this rank walks lanes rank, rank + world, ...
+        sync_clips = LaneClipDataset(base, cfg, sync_clips.wild, global_batch, total)
+        async_clips = LaneClipDataset(base, cfg, async_clips.wild, global_batch, total) if two else None
 
     writer = None
     if rank == 0:
@@ -216,8 +237,14 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         clips.set_epoch(epoch)
         # the rest of this epoch (or up to the switch to async), each rank taking its share
         end = min(per_epoch, stop_at - epoch * per_epoch, (async_from - epoch * per_epoch) if not use_async else per_epoch)
-        order = _batches(len(clips), global_batch, cfg.train.seed, epoch)
-        mine = [order[i % len(order)][rank::world] for i in range(step - epoch * per_epoch, end)]
+        if stream:  # step s takes every lane's clip s; the memory starts empty where the setting changes
+            mine = [[(epoch * per_epoch + i) * global_batch + lane for lane in range(rank, global_batch, world)]
+                    for i in range(step - epoch * per_epoch, end)]
+            if step == async_from:
+                objective.state_in = None
+        else:
+            order = _batches(len(clips), global_batch, cfg.train.seed, epoch)
+            mine = [order[i % len(order)][rank::world] for i in range(step - epoch * per_epoch, end)]
         # its own generator: creating a loader must not draw from the global RNG (exact resume)
         loader = torch.utils.data.DataLoader(clips, batch_sampler=mine, collate_fn=collate_clips,
                                              num_workers=cfg.train.num_workers,
@@ -228,6 +255,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
                 g["lr"] = get_lr(step, total, cfg)
             model.train()
             terms = train_step(runner, opt, steps, model, cfg)
+            objective.state_in = objective.state_out
             step += 1
             last_loss = float(terms["total"].detach())
             if rank == 0:
@@ -238,7 +266,8 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
                         writer.add_scalar(f"loss/{k}", float(v.detach()), step)
                     writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
                 if step % cfg.train.ckpt_every == 0 and step < stop_at:
-                    save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
+                    save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best,
+                                    extra=_carried(objective))
                 if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
                     best = _validate(model, cfg, out, writer, step, best, opt, epoch)
             if max_minutes and time.time() - t_start > 60 * max_minutes:
@@ -249,7 +278,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     info = {"steps": step, "total_steps": total, "minutes": (time.time() - t_start) / 60, "last_loss": last_loss}
     if rank == 0:
         save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=step // per_epoch, best=best,
-                        extra={"train": info})
+                        extra={"train": info, **_carried(objective)})
         if validate:
             best = _validate(model, cfg, out, writer, step, best, opt, step // per_epoch)
         writer.close()
@@ -259,6 +288,12 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         dist.destroy_process_group()
     info["best_val"] = best
     return info
+
+
+def _carried(objective: ClipObjective) -> dict:
+    """What latest.pt keeps of streaming training: the lanes' memory (rank 0's), so a resumed run
+    goes on from it."""
+    return {"carried_memory": objective.state_in.to_dict()} if objective.state_in is not None else {}
 
 
 def _validate(model, cfg, out: Path, writer, step, best, opt, epoch):

@@ -25,6 +25,21 @@ class WorldState:
     history_valid: torch.Tensor | None = None
     memory: list | None = None
 
+    def to_dict(self) -> dict:
+        """Plain tensors, lists and dicts (what a ``weights_only`` checkpoint can hold)."""
+        return {"hidden": list(self.hidden), "recon": self.recon, "keys": [list(k) for k in self.keys],
+                "history": list(self.history), "history_valid": self.history_valid,
+                "memory": None if self.memory is None else [dict(d) for d in self.memory]}
+
+    @classmethod
+    def from_dict(cls, d: dict, device=None) -> "WorldState":
+        def mv(t):
+            return t.to(device) if torch.is_tensor(t) and device is not None else t
+
+        return cls([mv(h) for h in d["hidden"]], mv(d["recon"]), [tuple(k) for k in d["keys"]],
+                   [mv(h) for h in d["history"]], mv(d["history_valid"]),
+                   None if d["memory"] is None else [{k: mv(v) for k, v in m.items()} for m in d["memory"]])
+
     def detach(self) -> "WorldState":
         return WorldState([h.detach() for h in self.hidden], None if self.recon is None else self.recon.detach(),
                           list(self.keys), [h.detach() for h in self.history], self.history_valid,
