@@ -161,7 +161,6 @@ def test_broken_checkpoints_are_one_line_errors(tiny_data, tmp_path, capsys, con
     (["train", "tiny", "model.nope=1"], "unknown key 'model.nope'"),
     (["train", "tiny", "train.batch_size=two"], "'train.batch_size' must be an integer"),
     (["table", "nonsense"], "'nonsense' must look like NAME=RESULTS.json"),
-    (["compare", "{tmp}/a.json,{tmp}/b.json", "{tmp}/c.json"], "2 results for A but 1 for B"),
     (["table", "a={tmp}/junk.json"], "junk.json: cannot read results"),
 ])
 def test_cli_argument_errors_are_one_line(tmp_path, capsys, args, match):
@@ -241,14 +240,15 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     assert "ego-side ms" in out and "local sort: per-frame" not in out  # several seeds: only the one table
     assert f"| b | 2 | " in out and f"| {ap7:.2f} (" in out and "| 12 | +0.00 [+0.00, +0.00] | +0.00 [+0.00, +0.00] |" in out
     assert "| a | 1 | " in out and " | - | - | - |" in out  # the reference: no latency entry, no difference
-    assert main(["-q", "table", f"a={ev},{ev}", f"b={ev},{ev},{ev}", "--ref", "a"]) == 2
-    assert "a has 2 seeds and b 3" in capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["-q", "table", f"a={ev},{ev}", f"b={ev},{ev},{ev}", "--ref", "a"]) == 0  # 2 seeds against 3
+    assert "| b | 3 | " in capsys.readouterr().out
     bench.write_text(json.dumps({"a (fp32)": {"ego_side_ms": 1}, "a (bf16)": {"ego_side_ms": 2}}))
     assert main(["-q", "table", f"a={ev}", "--latency", str(bench)]) == 2
     assert "several entries for 'a'" in capsys.readouterr().err
     # compare over several seeds: the same results twice per side give a zero mean difference
     capsys.readouterr()
-    assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev}"]) == 0
+    assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev},{ev}"]) == 0
     out = capsys.readouterr().out
-    assert "mean of 2 seeds" in out and "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
+    assert "mean of 2 seeds" in out and "mean of 3 seeds" in out and "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
     assert "| flip rate % (lower is steadier) | - |" in out  # eval now writes per-scenario stability counts

@@ -191,6 +191,14 @@ def test_paired_bootstrap_exact_and_intervals():
     assert one["diff"] == pytest.approx(cmp["diff"]) and one["low"] == pytest.approx(cmp["low"])
     two = pooled_bootstrap([(a, b), (a, a)], n_boot=200)["ap"]["0.5"]["global"]
     assert two["diff"] == pytest.approx(cmp["diff"] / 2) and two["per_seed"] == pytest.approx([cmp["diff"], 0.0])
+    # unequal seed counts: every A with every B, the mean of A's seeds minus the mean of B's
+    from world4v2x.eval.bootstrap import seed_pairs
+    assert seed_pairs([a, b], [b, a]) == [(a, b), (b, a)]
+    cross = pooled_bootstrap(seed_pairs([a, b], [a, a, b]), n_boot=200)["ap"]["0.5"]["global"]
+    assert cross["a"] == pytest.approx((cmp["a"] + cmp["b"]) / 2) and cross["b"] == pytest.approx((2 * cmp["a"] + cmp["b"]) / 3)
+    assert cross["diff"] == pytest.approx(cross["a"] - cross["b"]) and len(cross["per_seed"]) == 6
+    with pytest.raises(CompareError, match="one per training seed"):
+        seed_pairs([], [a])
     other = _results({"x": per_a["s0"]})
     with pytest.raises(CompareError, match="different scenarios"):
         paired_bootstrap(a, other)

@@ -158,17 +158,14 @@ def _read_results(path: str):
 
 
 def _cmd_compare(a) -> int:
-    from .eval.bootstrap import compare_table, flip_bootstrap, ghost_bootstrap, pooled_bootstrap, recall_bootstrap
+    from .eval.bootstrap import compare_table, flip_bootstrap, ghost_bootstrap, pooled_bootstrap, recall_bootstrap, seed_pairs
 
     # A and B may each be a comma-separated list: the same methods' results of several training
-    # seeds, paired in order (the statistic is then the seed mean of A - B)
+    # seeds (the statistic is then A's seed mean minus B's; ``seed_pairs``)
     if a.json and Path(a.json).exists() and not a.force:
         print(f"error: {a.json} already exists; pass --force to replace it, or choose another --json", file=sys.stderr)
         return 2
     lists = [a.results_a.split(","), a.results_b.split(",")]
-    if len(lists[0]) != len(lists[1]):
-        print(f"error: compare: {len(lists[0])} results for A but {len(lists[1])} for B (one per seed each)", file=sys.stderr)
-        return 2
     res = [[], []]
     for k in (0, 1):
         for path in lists[k]:
@@ -183,14 +180,15 @@ def _cmd_compare(a) -> int:
         return 2
     out = {}
     for setting in settings:
-        pairs = [(ra[setting], rb[setting]) for ra, rb in zip(*res)]
+        pairs = [(ra[setting], rb[setting]) for ra, rb in seed_pairs(*res)]
         cmp = pooled_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
+        cmp["seeds"] = [len(res[0]), len(res[1])]
         cmp["flip_rate"] = flip_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         cmp["recall"] = recall_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         cmp["ghosts"] = ghost_bootstrap(pairs, n_boot=a.n_boot, seed=a.seed)
         out[setting] = cmp
-        label = (lambda x: x if len(lists[0]) == 1 else f"mean of {len(lists[0])} seeds: {x}")  # noqa: E731
-        print(compare_table(cmp, setting, label(a.results_a), label(a.results_b)) + "\n")
+        label = (lambda x, n: x if n == 1 else f"mean of {n} seeds: {x}")  # noqa: E731
+        print(compare_table(cmp, setting, label(a.results_a, len(res[0])), label(a.results_b, len(res[1]))) + "\n")
     if a.json:
         from .engine.evaluate import write_json
 
@@ -206,16 +204,6 @@ def _cmd_sweep(a) -> int:
     return 0
 
 
-def _seed_pairs(ref: list, row: list, names: tuple) -> list:
-    """(ref, row) result pairs for a seed-pooled comparison: paired in seed order when both have
-    the same count, the one result of a single-seed side paired with every seed of the other."""
-    if len(ref) == len(row):
-        return list(zip(ref, row))
-    if len(ref) == 1 or len(row) == 1:
-        return [(a, b) for a in ref for b in row]
-    raise ValueError(f"table: {names[0]} has {len(ref)} seeds and {names[1]} {len(row)}; give the same number, or one")
-
-
 def _cmd_table(a) -> int:
     """Table 1 from separately evaluated results.json files: ``name=RESULTS[,RESULTS...]`` (one
     per training seed; a row's figures are the seed means)."""
@@ -223,7 +211,7 @@ def _cmd_table(a) -> int:
 
     from .engine.report import bootstrap_cells
     from .eval import method_table, table_one
-    from .eval.bootstrap import CompareError, pooled_bootstrap
+    from .eval.bootstrap import CompareError, pooled_bootstrap, seed_pairs
 
     rows = {}
     for item in a.results:
@@ -268,7 +256,7 @@ def _cmd_table(a) -> int:
         try:
             for name, res in rows.items():
                 if name != a.ref:
-                    pairs = _seed_pairs(rows[a.ref], res, (a.ref, name))
+                    pairs = seed_pairs(rows[a.ref], res)
                     diffs[name] = {s: pooled_bootstrap([(x[s], y[s]) for x, y in pairs], n_boot=a.n_boot) for s in ("sync", "async")}
         except (ValueError, CompareError) as exc:
             print(f"error: {exc}", file=sys.stderr)
@@ -454,7 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")
     s.add_argument("results_a", help="results.json (or its folder) of method A; A1,A2,... for several training seeds")
-    s.add_argument("results_b", help="results.json (or its folder) of method B, same split; B1,B2,... paired with A's")
+    s.add_argument("results_b", help="results.json (or its folder) of method B, same split; B1,B2,... "
+                   "for its seeds (A's seed mean minus B's; paired in seed order when the counts match)")
     s.add_argument("--n-boot", type=COUNT, default=2000, help="bootstrap replicates")
     s.add_argument("--seed", type=NONNEG, default=0, help="bootstrap seed")
     s.add_argument("--json", default=None, help="also write the comparison here")
@@ -465,7 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("results", nargs="+", help="NAME=RESULTS.json (or NAME=EVAL_FOLDER), in row order; "
                    "NAME=R0,R1,R2 for several training seeds (the row shows their means)")
     s.add_argument("--ref", default=None, help="also print REF minus every row with a paired bootstrap interval "
-                   "(seed-pooled: paired in seed order, or a one-seed side against every seed of the other)")
+                   "(seed-pooled: the seed means' difference, paired in seed order when the counts match, every seed "
+                   "with every seed otherwise)")
     s.add_argument("--latency", default=None, help="a benchmarks/model_speed.py --json file: its ego_side_ms per "
                    "row name, as a column")
     s.add_argument("--n-boot", type=COUNT, default=2000, help="bootstrap replicates")

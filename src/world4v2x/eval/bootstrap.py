@@ -98,10 +98,11 @@ def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0
 
 def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
     """Several training seeds of the same two methods: ``pairs`` = [(res_a, res_b), ...], one per
-    seed, all on the same split. The statistic is the seed-mean of A - B; every replicate draws
+    seed (or every A seed with every B seed: ``seed_pairs``), all on the same split. The statistic
+    is the mean over the pairs of A - B; every replicate draws
     ONE multiset of scenarios and applies it to every seed's pair, so the interval covers both the
     scenario sampling and (through the mean) the seeds actually trained. ``a`` / ``b`` are seed
-    means; ``per_seed`` the seeds' own differences. With one pair this is ``paired_bootstrap``."""
+    means; ``per_seed`` the pairs' own differences. With one pair this is ``paired_bootstrap``."""
     if not pairs:
         raise CompareError("no pair of results to compare")
     for res_a, res_b in pairs:
@@ -112,12 +113,22 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
             raise CompareError("the seeds' results cover different scenarios: the same split is needed for every seed")
     thr = pairs[0][0].get("thresholds") or list(pairs[0][0]["ap"])
     draws = _draws(len(names), n_boot, seed)
-    out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "seeds": len(pairs), "ap": {}}
+    out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "pairs": len(pairs), "ap": {}}
     for k, t in enumerate(thr):
         recs = [(_MultisetAP(_records(a["per_scenario"], names, k)), _MultisetAP(_records(b["per_scenario"], names, k)))
                 for a, b in pairs]
         out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level)))
     return out
+
+
+def seed_pairs(a: list, b: list) -> list:
+    """The (A, B) pairs that make a seed-pooled comparison of A's and B's training seeds: paired in
+    order when both have as many, every A with every B otherwise. Either way the pooled statistic,
+    the mean over the pairs of A - B, is the mean over A's seeds minus the mean over B's (each seed
+    weighs the same), and every replicate applies one draw of scenarios to all of them."""
+    if not a or not b:
+        raise CompareError("no results to compare: each side needs one per training seed")
+    return list(zip(a, b)) if len(a) == len(b) else [(x, y) for x in a for y in b]
 
 
 def _draws(n: int, n_boot: int, seed: int) -> np.ndarray:
