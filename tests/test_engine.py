@@ -273,3 +273,6 @@ def test_streaming_training_resumes_exactly_with_its_carried_memory(tiny_data, t
     cfg = _cfg(tiny_data, "train.burn_in_frames=0", "train.carry_memory=true", "train.ckpt_every=1")
     half = _two_halves_equal_one_run(cfg, tmp_path)
     assert half["extra"]["carried_memory"]["hidden"]  # the lanes' memory is kept
+    from world4v2x.engine.export import export
+    export(tmp_path / "a" / "latest.pt", tmp_path / "shipped.pt")
+    assert "carried_memory" not in load_checkpoint(tmp_path / "shipped.pt")["extra"]  # not shipped with the weights

@@ -24,8 +24,10 @@ def export(src, dst, overrides: list[str] | None = None) -> None:
     cfg = trained_config(ck, rest, name=names[-1] if names else None)
     model = build_model(cfg)
     load_model_state(model, ck)
+    # the training's own state stays behind with its optimiser (streaming training's lane memory)
+    kept = {k: v for k, v in (ck.get("extra") or {}).items() if k != "carried_memory"}
     save_checkpoint(dst, model=model, cfg=cfg, optimizer=None, step=ck["step"], epoch=ck["epoch"], best=ck["best"],
-                    extra=ck.get("extra", {}) | {"exported_from": str(ck["path"]), "export_overrides": list(overrides or [])})
+                    extra=kept | {"exported_from": str(ck["path"]), "export_overrides": list(overrides or [])})
 
 
 if __name__ == "__main__":  # pragma: no cover
