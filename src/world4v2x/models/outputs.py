@@ -33,17 +33,21 @@ class WorldState:
 
     @classmethod
     def from_dict(cls, d: dict, device=None) -> "WorldState":
-        def mv(t):
-            return t.to(device) if torch.is_tensor(t) and device is not None else t
+        state = cls(list(d["hidden"]), d["recon"], [tuple(k) for k in d["keys"]], list(d["history"]), d["history_valid"],
+                    None if d["memory"] is None else [dict(m) for m in d["memory"]])
+        return state if device is None else state.map_tensors(lambda t: t.to(device))
 
-        return cls([mv(h) for h in d["hidden"]], mv(d["recon"]), [tuple(k) for k in d["keys"]],
-                   [mv(h) for h in d["history"]], mv(d["history_valid"]),
-                   None if d["memory"] is None else [{k: mv(v) for k, v in m.items()} for m in d["memory"]])
+    def map_tensors(self, fn) -> "WorldState":
+        """The same state with ``fn`` applied to every tensor it holds (the keys are shared)."""
+        def opt(t):
+            return None if t is None else fn(t)
+
+        return WorldState([fn(h) for h in self.hidden], opt(self.recon), list(self.keys), [fn(h) for h in self.history],
+                          opt(self.history_valid),
+                          None if self.memory is None else [{k: fn(v) for k, v in d.items()} for d in self.memory])
 
     def detach(self) -> "WorldState":
-        return WorldState([h.detach() for h in self.hidden], None if self.recon is None else self.recon.detach(),
-                          list(self.keys), [h.detach() for h in self.history], self.history_valid,
-                          None if self.memory is None else [{k: v.detach() for k, v in d.items()} for d in self.memory])
+        return self.map_tensors(lambda t: t.detach())
 
 
 @dataclass
