@@ -59,9 +59,10 @@ VARIANTS = {
 # the comparison methods: a shipped config per preset instead of overrides
 METHODS = ("late", "early", "attfuse", "v2xvit", "where2comm", "select2col", "ermvp", "cost", "confidence_v2x")
 VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
-# the attention pair of Table 1 (World4V2X and Model 3 with attention in place of max) and
-# World4V2X on CoST's aggregation, demo only
-VARIANTS.update({m: {"demo": f"demo_{m}"} for m in ("w_attention", "framewise_attention", "w_cost")})
+# World4V2X on another row's aggregation and its controls (demo only), named as the main job's rows
+# (``engine.demo.ALL_ROWS``), so that ``world4v2x table --latency`` finds each row under its name
+VARIANTS.update({m: {"demo": f"demo_{c}"} for m, c in (("world4v2x_attention", "w_attention"), ("framewise_attention", "framewise_attention"),
+                                                       ("w_cost", "w_cost"), ("w_v2xvit", "w_v2xvit"))})
 # OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py),
 # in the layout our models run by (``precision.use_channels_last``)
 VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}

@@ -24,7 +24,7 @@ else
 fi
 PRESET=${PRESET:-demo}
 case "$PRESET" in
-  demo) rows="attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention"
+  demo) rows="attfuse cost v2xvit where2comm select2col ermvp confidence_v2x late early w_attention framewise_attention w_cost w_v2xvit"
         out=runs/table1 ;;
   urban) rows="world4v2x framewise attfuse"; out=runs/urban ;;
   *) echo "error: PRESET=$PRESET: expected demo or urban" >&2; exit 2 ;;

@@ -204,6 +204,52 @@ def test_paired_bootstrap_exact_and_intervals():
         paired_bootstrap(a, other)
 
 
+
+def test_pooled_bootstrap_draws_each_result_once_and_a_memo_changes_no_float(monkeypatch):
+    """A result in several pairs (every seed with every seed) is drawn once per replicate, and a
+    memo kept across calls (``table``: the reference row against each row) reuses its replicates:
+    the same floats as computing every pair afresh, for fewer AP computations."""
+    from world4v2x.eval import bootstrap as bs
+
+    rng = np.random.default_rng(5)
+    res = []
+    for m in range(4):
+        per = {}
+        for i in range(7):
+            s = np.round(rng.random(12), 2)  # ties, some mixing TP and FP
+            per[f"s{i}"] = (s, list(rng.random(12) < 0.3 + 0.1 * m), 9)
+        res.append(_results(per))
+    ref, rows = res[:2], [[res[2]], [res[3], res[2]]]
+
+    def fresh(pairs):  # the statistic pair by pair, replicate by replicate: the definition
+        names = sorted(pairs[0][0]["per_scenario"])
+        draws = bs._draws(len(names), 150, 0)
+        recs = [(bs._MultisetAP(bs._records(x["per_scenario"], names, 0)),
+                 bs._MultisetAP(bs._records(y["per_scenario"], names, 0))) for x, y in pairs]
+        d = np.array([np.mean([r[0](idx) - r[1](idx) for r in recs], axis=0) for idx in draws])
+        return 100 * np.percentile(d, [100 * (1 - 0.95) / 2, 100 * (1 + 0.95) / 2], axis=0)  # the level's own floats
+
+    calls = []
+    orig = bs._MultisetAP.__call__
+    monkeypatch.setattr(bs._MultisetAP, "__call__", lambda self, idx: calls.append(1) or orig(self, idx))
+    memo, want_new = {}, [3, 1]  # the memo's first call draws both ref seeds and res 2; the next only res 3
+    for row in rows:
+        pairs = bs.seed_pairs(ref, row)
+        want = fresh(pairs)
+        calls.clear()
+        plain = bs.pooled_bootstrap(pairs, n_boot=150)
+        n_plain = len(calls)
+        calls.clear()
+        kept = bs.pooled_bootstrap(pairs, n_boot=150, memo=memo)
+        n_kept = len(calls)
+        for order, k in zip(bs.ORDERS, range(2)):
+            assert plain["ap"]["0.5"][order] == kept["ap"]["0.5"][order]
+            assert [plain["ap"]["0.5"][order]["low"], plain["ap"]["0.5"][order]["high"]] == list(want[:, k])
+        # each distinct result once (each of the split and 150 draws): 2 + 1, then 2 + 2 without a memo
+        assert n_plain == 151 * (len(ref) + len(row))
+        assert n_kept == 151 * want_new.pop(0)
+
+
 def test_bootstrap_intervals_equal_a_per_order_recomputation():
     """Both orders come from one concatenation per replicate: the interval of each order equals
     the one from recomputing that order's AP replicate by replicate, with the same draws."""

@@ -391,3 +391,31 @@ def test_compositions_are_registered_without_weights_of_their_own():
         assert type(model.composition) is COMPOSITIONS[mode]
         names[mode] = set(model.state_dict())
     assert all(n == names["cooperative"] for n in names.values())
+
+
+# World4V2X on a comparison row's aggregation (issue item: what the world model adds on top of the
+# best aggregation) and that row: the variant's config is demo.yaml with the row's sections
+WORLD_MODEL_ON = {"w_attention": "attfuse", "w_cost": "cost", "w_v2xvit": "v2xvit"}
+
+
+@pytest.mark.parametrize("name", sorted(WORLD_MODEL_ON))
+def test_world_model_on_a_rows_aggregation_is_demo_with_that_rows_sections_and_trains(name, tiny_data):
+    row = config_to_dict(load_config(f"demo_{WORLD_MODEL_ON[name]}"))
+    variant, demo = config_to_dict(load_config(f"demo_{name}")), config_to_dict(load_config("demo"))
+    for key in ("comm", "fusion"):
+        assert variant["model"][key] == row["model"][key], (name, key)
+    for c in (variant, demo):
+        c.pop("name")
+        c["model"].pop("comm"), c["model"].pop("fusion")
+    assert variant == demo, name  # SOM, TCE, CDR, the burn-in: exactly Model 0's
+    # at the tiny sizes: the memory and CDR run on the row's fusion and every parameter trains
+    cfg = load_config("tiny", [f"data.root={tiny_data}"] + [f"model.{k}={json.dumps(row['model'][k])}" for k in ("comm", "fusion")])
+    assert cfg.model.tce.enabled and cfg.model.cdr.enabled
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    assert model.stateful
+    loss = ClipObjective(model, cfg)(clips(cfg, rsu_ego=True))["total"]
+    assert torch.isfinite(loss)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, missing

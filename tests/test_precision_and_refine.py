@@ -337,3 +337,31 @@ def test_gpu_check_runs_its_whole_path_on_a_cpu(tmp_path):
     got = json.loads((tmp_path / "g.json").read_text())
     assert "machine" in got and "machine" in got["model_speed"] and got["ddp"]["ok"]
     assert set(got["train_speed"]) == {"tiny fp32", "tiny bf16"}
+
+
+def test_model_speed_times_every_table_row_under_the_rows_name():
+    """``world4v2x table --latency`` looks a row up by its name: every row of the main job (but the
+    1.6 m grid experiment) is a model_speed variant of that name, built from the row's own config."""
+    import importlib.util
+    import sys
+
+    from world4v2x.config import config_to_dict, load_config
+    from world4v2x.engine.demo import ALL_ROWS
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    spec = importlib.util.spec_from_file_location("bench_model_speed", bench / "model_speed.py")
+    ms = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(bench))
+    try:
+        spec.loader.exec_module(ms)
+    finally:
+        sys.path.remove(str(bench))
+    for name, (config, _) in ALL_ROWS.items():
+        if name.endswith("_coarse"):
+            continue
+        assert name in ms.VARIANTS, name
+        var = ms.VARIANTS[name]
+        got = config_to_dict(load_config(var["demo"]) if isinstance(var, dict) else load_config("demo", var))
+        want = config_to_dict(load_config(config))
+        got.pop("name"), want.pop("name")
+        assert got == want, name

@@ -253,11 +253,13 @@ def _cmd_table(a) -> int:
         out += [method_table(one, "global"), method_table(one, "local")]
     diffs = {}
     if a.ref:
+        memo = {}  # the reference row's replicates, drawn once for every row
         try:
             for name, res in rows.items():
                 if name != a.ref:
                     pairs = seed_pairs(rows[a.ref], res)
-                    diffs[name] = {s: pooled_bootstrap([(x[s], y[s]) for x, y in pairs], n_boot=a.n_boot) for s in ("sync", "async")}
+                    diffs[name] = {s: pooled_bootstrap([(x[s], y[s]) for x, y in pairs], n_boot=a.n_boot, memo=memo)
+                                   for s in ("sync", "async")}
         except (ValueError, CompareError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

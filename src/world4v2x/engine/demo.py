@@ -41,6 +41,7 @@ DEMO_ROWS = {
     "world4v2x_attention": ("demo_w_attention", "Model 0 with attention aggregation of X^ (experiment; its control: framewise_attention)"),
     "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control)"),
     "w_cost": ("demo_w_cost", "SOM + TCE + CDR on CoST's communication and fusion (experiment; its control: cost)"),
+    "w_v2xvit": ("demo_w_v2xvit", "SOM + TCE + CDR on V2X-ViT's fusion (experiment; its control: v2xvit)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
 # trained with the same recipe (checkpoints/demo/README.md; its table gives each row's grid). CoST and
@@ -62,7 +63,8 @@ WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
 # under that change. The report prints these pairs besides every row against World4V2X.
 EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_coarse", "framewise_coarse"),
-                    ("world4v2x_attention", "framewise_attention"), ("w_cost", "cost"))
+                    ("world4v2x_attention", "framewise_attention"), ("w_cost", "cost"),
+                    ("w_v2xvit", "v2xvit"))
 
 
 def world4v2x_reference(name: str, results: dict) -> str | None:

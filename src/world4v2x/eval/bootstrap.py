@@ -96,13 +96,17 @@ def paired_bootstrap(res_a: dict, res_b: dict, n_boot: int = 2000, seed: int = 0
     return pooled_bootstrap([(res_a, res_b)], n_boot, seed, level)
 
 
-def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> dict:
+def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: float = 0.95, memo: dict | None = None) -> dict:
     """Several training seeds of the same two methods: ``pairs`` = [(res_a, res_b), ...], one per
     seed (or every A seed with every B seed: ``seed_pairs``), all on the same split. The statistic
     is the mean over the pairs of A - B; every replicate draws
     ONE multiset of scenarios and applies it to every seed's pair, so the interval covers both the
     scenario sampling and (through the mean) the seeds actually trained. ``a`` / ``b`` are seed
-    means; ``per_seed`` the pairs' own differences. With one pair this is ``paired_bootstrap``."""
+    means; ``per_seed`` the pairs' own differences. With one pair this is ``paired_bootstrap``.
+
+    Each result's AP is drawn once per replicate however many pairs it is in; ``memo``, a dict the
+    caller keeps, carries those replicates over to later calls with the same split, ``n_boot`` and
+    ``seed`` (``table``: the reference row against every other row). The same floats either way."""
     if not pairs:
         raise CompareError("no pair of results to compare")
     for res_a, res_b in pairs:
@@ -114,10 +118,20 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     thr = pairs[0][0].get("thresholds") or list(pairs[0][0]["ap"])
     draws = _draws(len(names), n_boot, seed)
     out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "pairs": len(pairs), "ap": {}}
+    memo = {} if memo is None else memo
     for k, t in enumerate(thr):
-        recs = [(_MultisetAP(_records(a["per_scenario"], names, k)), _MultisetAP(_records(b["per_scenario"], names, k)))
-                for a, b in pairs]
-        out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level)))
+        built: dict = {}
+
+        def multiset(res):
+            if id(res) not in built:
+                built[id(res)] = _MultisetAP(_records(res["per_scenario"], names, k))
+                # the result itself is the key's owner (kept alive with it, so its id is not reused)
+                built[id(res)].key = ("ap", id(res), k, n_boot, seed, tuple(names))
+                built[id(res)].owner = res
+            return built[id(res)]
+
+        recs = [(multiset(a), multiset(b)) for a, b in pairs]
+        out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level, memo)))
     return out
 
 
@@ -136,16 +150,26 @@ def _draws(n: int, n_boot: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
 
 
-def _pooled_intervals(recs: list, stat, draws: np.ndarray, level: float) -> list:
+def _pooled_intervals(recs: list, stat, draws: np.ndarray, level: float, memo: dict | None = None) -> list:
     """``recs``: per seed (A's records, B's records); ``stat(records, scenario indices)`` K
     fractions at once (an array; the AP in both orders from one concatenation). Per statistic, the
     seed-mean of A - B on the split and its ``level`` interval over ``draws`` (each replicate
-    applied to every seed), in %."""
+    applied to every seed), in %. A records object in several pairs is evaluated once per draw;
+    ``memo`` keeps those evaluations under the object's ``key`` (its id without one)."""
     full = np.arange(draws.shape[1])
-    a = np.array([np.atleast_1d(stat(ra, full)) for ra, _ in recs])  # (seeds, K)
-    b = np.array([np.atleast_1d(stat(rb, full)) for _, rb in recs])
-    d = np.array([np.mean([np.atleast_1d(stat(ra, idx)) - np.atleast_1d(stat(rb, idx)) for ra, rb in recs], axis=0)
-                  for idx in draws])  # (n_boot, K)
+    memo = {} if memo is None else memo
+
+    def evaluated(r):
+        key = getattr(r, "key", None) or ("id", id(r))
+        if key not in memo:
+            memo[key] = (np.atleast_1d(stat(r, full)), np.array([np.atleast_1d(stat(r, idx)) for idx in draws]),
+                         getattr(r, "owner", r))  # the owner keeps the id in the key from being reused
+        return memo[key]
+
+    ev = [(evaluated(ra), evaluated(rb)) for ra, rb in recs]
+    a = np.array([ea[0] for ea, _ in ev])  # (seeds, K)
+    b = np.array([eb[0] for _, eb in ev])
+    d = np.mean([ea[1] - eb[1] for ea, eb in ev], axis=0)  # (n_boot, K)
     lo, hi = np.percentile(d, [100 * (1 - level) / 2, 100 * (1 + level) / 2], axis=0)
     return [{"a": 100 * a[:, k].mean(), "b": 100 * b[:, k].mean(), "diff": 100 * (a[:, k] - b[:, k]).mean(),
              "low": 100 * lo[k], "high": 100 * hi[k], "excludes_zero": bool(lo[k] > 0 or hi[k] < 0),
