@@ -4,6 +4,10 @@
 # the queued rows one after another with the shipped recipe (scripts/train_rows.sh, checkpoints/demo/
 # README.md) and leave under OUT each finished row's exported checkpoint (<row>_s<seed>.pt), the GPU
 # check's JSON and one archive of the logs and TensorBoard files (logs.tgz): at most 8 files.
+# With EVAL=1 (the default for PRESET=demo) each finished row is also evaluated on Table 1's test
+# split (seed 16180, 24 scenarios, simulated here once: TEST_DATA, default data/demo_t1) in both
+# settings, and its results.json lands in results.tgz as <row>_s<seed>.json.gz (the form of
+# results/demo_t1/), when 2 minutes are left for it.
 #   OUT=$OUT QUEUE="cost:2 w_cost:2 framewise:1" bash scripts/gpu_queue.sh
 # QUEUE: row:seed items (a row is a config demo_<row>, world4v2x the config demo). PRESET=urban: the
 # urban data (simulated here when missing) and its configs urban_<row> (scripts/train_rows.sh).
@@ -11,8 +15,8 @@
 # and is cut by --max-minutes before the limit (a cut row is not exported: the machine does not keep
 # it).
 # On the CPU, tiny (a rehearsal, not figures):
-#   OUT=/tmp/q W4V_PYTHON=.venv/bin/python CHECK=0 QUEUE="framewise:0" EXTRA="train.max_steps=4" \
-#     DATA=data/demo bash scripts/gpu_queue.sh
+#   OUT=/tmp/q RUNS=/tmp/qruns W4V_PYTHON=.venv/bin/python CHECK=0 QUEUE="framewise:0" EXTRA="train.max_steps=4" \
+#     TEST_DATA=/tmp/q_t1 TEST_SCENARIOS=4 DATA=data/demo bash scripts/gpu_queue.sh   # about 5 min on 2 cores
 set -uo pipefail
 cd "$(dirname "$0")/.."
 t0=$(date +%s)
@@ -22,6 +26,9 @@ LIMIT_S=${LIMIT_S:-540}
 export PRESET=${PRESET:-demo}
 DATA=${DATA:-data/$PRESET}
 RUNS=${RUNS:-runs/gpu}
+EVAL=${EVAL:-$([ "$PRESET" = demo ] && echo 1 || echo 0)}
+TEST_DATA=${TEST_DATA:-data/demo_t1}
+TEST_SCENARIOS=${TEST_SCENARIOS:-96}  # split by the simulator's ratios: 24 of them are the test split
 export W4V_PYTHON=${W4V_PYTHON:-python3}
 export PYTHONPATH=$PWD/src${PYTHONPATH:+:$PYTHONPATH}
 PY=$W4V_PYTHON
@@ -57,10 +64,24 @@ for item in $QUEUE; do
     bash scripts/train_rows.sh > "$logs/${row}_s$seed.log" 2>&1
   rc=$?
   echo "$row seed $seed: rc=$rc, $(( $(date +%s) - ts )) s" | tee -a "$logs/machine.txt"
-  [ -f "$RUNS/${row}_s$seed/$row.pt" ] && cp "$RUNS/${row}_s$seed/$row.pt" "$OUT/${row}_s$seed.pt"
+  [ -f "$RUNS/${row}_s$seed/$row.pt" ] || continue
+  cp "$RUNS/${row}_s$seed/$row.pt" "$OUT/${row}_s$seed.pt"
+  [ "$EVAL" = 1 ] || continue
+  [ "$(left)" -lt 120 ] && { echo "$row seed $seed: not evaluated, $(left) s left" | tee -a "$logs/machine.txt"; continue; }
+  if [ ! -d "$TEST_DATA/test" ]; then
+    "$PY" -m world4v2x.cli -q simulate --out "$TEST_DATA" --preset demo --scenarios "$TEST_SCENARIOS" --splits test \
+      --seed 16180 --workers "$cores" >> "$logs/simulate.log" 2>&1 || { echo "test split: simulate failed"; continue; }
+  fi
+  ts=$(date +%s)
+  timeout $(( $(left) - 30 )) "$PY" -m world4v2x.cli -q eval "$RUNS/${row}_s$seed/$row.pt" --data "$TEST_DATA" --setting both \
+    --out "$RUNS/t1/${row}_s$seed" --force > "$logs/${row}_s${seed}_eval.log" 2>&1
+  echo "$row seed $seed: eval rc=$?, $(( $(date +%s) - ts )) s" | tee -a "$logs/machine.txt"
+  mkdir -p "$RUNS/results"
+  [ -f "$RUNS/t1/${row}_s$seed/results.json" ] && gzip -nc "$RUNS/t1/${row}_s$seed/results.json" > "$RUNS/results/${row}_s$seed.json.gz"
 done
+[ -d "$RUNS/results" ] && tar czf "$OUT/results.tgz" -C "$RUNS/results" .
 # the runs' logs, configs and TensorBoard files (not their optimiser-state checkpoints) in one archive
-tar czf "$OUT/logs.tgz" --exclude='*.pt' -C "$OUT" logs -C "$(cd "$RUNS" && pwd)" .
+tar czf "$OUT/logs.tgz" --exclude='*.pt' --exclude=./t1 --exclude=./results -C "$OUT" logs -C "$(cd "$RUNS" && pwd)" .
 rm -rf "$logs"
 echo "done after $(( $(date +%s) - t0 )) s"
 ls -la "$OUT"
