@@ -293,10 +293,25 @@ def test_benchmark_json_records_the_machine(tmp_path, capsys):
     assert "machine:" in capsys.readouterr().out
 
 
+def _benchmark_module(name: str):
+    """benchmarks/<name>.py imported as a module (with benchmarks/ on the path while it loads)."""
+    import importlib.util
+    import sys
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", bench / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(bench))
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(bench))
+    return mod
+
+
 def test_benchmark_scripts_name_what_they_count(tmp_path):
     """model_speed refuses an unknown variant with the list of known ones (before starting any
     child); train_speed's profile counts every convolution op, forward and backward, and nothing else."""
-    import importlib.util
     import subprocess
     import sys
 
@@ -304,13 +319,7 @@ def test_benchmark_scripts_name_what_they_count(tmp_path):
     r = subprocess.run([sys.executable, str(bench / "model_speed.py"), "--preset", "demo", "--variants", "world4v2x_nchw,nope"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "unknown variant(s) for preset demo: nope" in r.stderr and "world4v2x_nchw" in r.stderr
-    spec = importlib.util.spec_from_file_location("bench_train_speed", bench / "train_speed.py")
-    ts = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(bench))
-    try:
-        spec.loader.exec_module(ts)
-    finally:
-        sys.path.remove(str(bench))
+    ts = _benchmark_module("train_speed")
     for op in ("aten::convolution_backward", "aten::mkldnn_convolution", "aten::_slow_conv2d_forward",
                "aten::slow_conv_transpose2d", "aten::_convolution"):
         assert ts._is_conv(op), op
@@ -342,20 +351,10 @@ def test_gpu_check_runs_its_whole_path_on_a_cpu(tmp_path):
 def test_model_speed_times_every_table_row_under_the_rows_name():
     """``world4v2x table --latency`` looks a row up by its name: every row of the main job (but the
     1.6 m grid experiment) is a model_speed variant of that name, built from the row's own config."""
-    import importlib.util
-    import sys
-
     from world4v2x.config import config_to_dict, load_config
     from world4v2x.engine.demo import ALL_ROWS
 
-    bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    spec = importlib.util.spec_from_file_location("bench_model_speed", bench / "model_speed.py")
-    ms = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(bench))
-    try:
-        spec.loader.exec_module(ms)
-    finally:
-        sys.path.remove(str(bench))
+    ms = _benchmark_module("model_speed")
     for name, (config, _) in ALL_ROWS.items():
         if name.endswith("_coarse"):
             continue
