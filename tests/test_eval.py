@@ -204,7 +204,6 @@ def test_paired_bootstrap_exact_and_intervals():
         paired_bootstrap(a, other)
 
 
-
 def test_pooled_bootstrap_draws_each_result_once_and_a_memo_changes_no_float(monkeypatch):
     """A result in several pairs (every seed with every seed) is drawn once per replicate, and a
     memo kept across calls (``table``: the reference row against each row) reuses its replicates:

@@ -105,8 +105,9 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     means; ``per_seed`` the pairs' own differences. With one pair this is ``paired_bootstrap``.
 
     Each result's AP is drawn once per replicate however many pairs it is in; ``memo``, a dict the
-    caller keeps, carries those replicates over to later calls with the same split, ``n_boot`` and
-    ``seed`` (``table``: the reference row against every other row). The same floats either way."""
+    caller keeps (with the results it holds, which it keys by identity), carries those replicates
+    over to later calls with the same split, ``n_boot`` and ``seed`` (``table``: the reference row
+    against every other row). The same floats either way."""
     if not pairs:
         raise CompareError("no pair of results to compare")
     for res_a, res_b in pairs:
@@ -120,15 +121,11 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     out = {"scenarios": len(names), "n_boot": n_boot, "level": level, "pairs": len(pairs), "ap": {}}
     memo = {} if memo is None else memo
     for k, t in enumerate(thr):
-        built: dict = {}
-
-        def multiset(res):
-            if id(res) not in built:
-                built[id(res)] = _MultisetAP(_records(res["per_scenario"], names, k))
-                # the result itself is the key's owner (kept alive with it, so its id is not reused)
-                built[id(res)].key = ("ap", id(res), k, n_boot, seed, tuple(names))
-                built[id(res)].owner = res
-            return built[id(res)]
+        def multiset(res):  # one per result and threshold; from the memo, its replicates come too
+            key = ("ap", id(res), k, n_boot, seed, tuple(names))
+            if key not in memo:
+                memo[key] = _MultisetAP(_records(res["per_scenario"], names, k))
+            return memo[key]
 
         recs = [(multiset(a), multiset(b)) for a, b in pairs]
         out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level, memo)))
@@ -155,15 +152,14 @@ def _pooled_intervals(recs: list, stat, draws: np.ndarray, level: float, memo: d
     fractions at once (an array; the AP in both orders from one concatenation). Per statistic, the
     seed-mean of A - B on the split and its ``level`` interval over ``draws`` (each replicate
     applied to every seed), in %. A records object in several pairs is evaluated once per draw;
-    ``memo`` keeps those evaluations under the object's ``key`` (its id without one)."""
+    ``memo`` keeps those evaluations (with the object, so that its id stays its own)."""
     full = np.arange(draws.shape[1])
     memo = {} if memo is None else memo
 
     def evaluated(r):
-        key = getattr(r, "key", None) or ("id", id(r))
+        key = ("stat", id(r))
         if key not in memo:
-            memo[key] = (np.atleast_1d(stat(r, full)), np.array([np.atleast_1d(stat(r, idx)) for idx in draws]),
-                         getattr(r, "owner", r))  # the owner keeps the id in the key from being reused
+            memo[key] = (np.atleast_1d(stat(r, full)), np.array([np.atleast_1d(stat(r, idx)) for idx in draws]), r)
         return memo[key]
 
     ev = [(evaluated(ra), evaluated(rb)) for ra, rb in recs]
