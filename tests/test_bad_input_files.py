@@ -227,6 +227,7 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     out = capsys.readouterr().out
     assert "global sort" in out and "local sort" in out and "| b |" in out and "MB/frame" in out
     assert "| b | +0.00 [+0.00, +0.00]" in out  # a row against itself
+    assert "a ranks " in out and "within noise of b +0.00 [+0.00, +0.00]" in out
     assert main(["-q", "table", f"a={tmp_path / 'ev'}", "--ref", "zz"]) == 2
     ev = str(tmp_path / "ev")
     # several seeds per row, and the ego-side latency of a benchmark JSON as a column

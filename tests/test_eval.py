@@ -299,3 +299,26 @@ def test_multiset_ap_equals_concatenate_and_sort_bit_for_bit_with_ties():
         ref = ap_from_matches(sc, tp[None], sum(recs[i][2] for i in idx), (0.5,))["0.5"]
         got = ms(idx)
         assert [float(v) for v in got] == [ref[o] for o in ORDERS], idx
+
+
+def test_rank_summary_orders_rows_and_groups_them_by_their_interval():
+    """``table --ref``'s rank line: the reference's rank by seed-mean AP, and each other row under
+    ahead of / within noise of / behind by the sign of its interval, not by the means alone."""
+    from world4v2x.eval import rank_summary
+
+    def res(ap):
+        return {s: {"ap": {"0.7": {"global": ap}}} for s in ("sync", "async")}
+
+    def diff(d, lo, hi):
+        v = {"diff": d, "low": lo, "high": hi, "excludes_zero": lo > 0 or hi < 0}
+        return {s: {"ap": {"0.7": {"global": v}}} for s in ("sync", "async")}
+
+    rows = {"ref": [res(0.50), res(0.54)], "top": [res(0.60)], "near": [res(0.51)], "low": [res(0.40)], "new": [res(0.1)]}
+    diffs = {"top": diff(-8.0, -10.0, -6.0), "near": diff(-1.0, -3.0, +1.0), "low": diff(+12.0, +9.0, +15.0)}
+    line = rank_summary(rows, "ref", diffs)
+    assert line.startswith("ref ranks 2 of 5 at async AP@0.7")
+    assert "ahead of low +12.00 [+9.00, +15.00]" in line and "within noise of near -1.00 [-3.00, +1.00]" in line
+    assert "behind top -8.00 [-10.00, -6.00]" in line and "no difference for new" in line
+    # a row whose mean is above the reference's but whose interval holds zero is not "behind"
+    diffs["top"] = diff(-8.0, -10.0, +0.5)
+    assert "within noise of top -8.00, near" in rank_summary(rows, "ref", diffs).replace(" [-10.00, +0.50]", "")

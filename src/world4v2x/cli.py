@@ -210,7 +210,7 @@ def _cmd_table(a) -> int:
     import json as _json
 
     from .engine.report import bootstrap_cells
-    from .eval import method_table, table_one
+    from .eval import method_table, rank_summary, table_one
     from .eval.bootstrap import CompareError, pooled_bootstrap, seed_pairs
 
     rows = {}
@@ -268,6 +268,7 @@ def _cmd_table(a) -> int:
                 "| Row | sync AP@0.5 | sync AP@0.7 | async AP@0.5 | async AP@0.7 |", "|---|---|---|---|---|"]
         out += [f"| {name} | {bootstrap_cells(cmp)} |" for name, cmp in diffs.items()]
         out.append("\n`*`: the interval excludes zero.\n")
+        out += [rank_summary(rows, a.ref, diffs, s) for s in ("async", "sync")] + [""]
     out += ["One table (AP in %, global sort, local sort in brackets; seed means):", "",
             table_one(rows, a.ref, diffs, latency)]
     print("\n".join(out))

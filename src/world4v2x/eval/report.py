@@ -74,6 +74,34 @@ def interval_cell(v: dict) -> str:
     return f"{v['diff']:+.2f} [{v['low']:+.2f}, {v['high']:+.2f}]{' *' if v['excludes_zero'] else ''}"
 
 
+def rank_summary(rows: dict, ref: str, diffs: dict, setting: str = "async", thr: str = "0.7") -> str:
+    """Where ``ref`` stands among the rows at one setting's AP@``thr`` (global sort, seed means):
+    its rank, then the other rows by what ``ref`` minus the row says: ahead of it (interval above
+    zero), within noise (interval holds zero), behind it (interval below zero), each with its
+    interval. ``rows`` and ``diffs`` as for :func:`table_one`; a row without a difference is
+    left out of the three lists and said so."""
+    def ap(seeds):
+        return _mean([100 * r[setting]["ap"][thr]["global"] for r in seeds])
+
+    order = sorted(rows, key=lambda n: -ap(rows[n]))
+    groups = {"ahead of": [], "within noise of": [], "behind": []}
+    missing = []
+    for name in order:
+        if name == ref:
+            continue
+        v = ((diffs.get(name) or {}).get(setting) or {}).get("ap", {}).get(thr, {}).get("global")
+        if v is None:
+            missing.append(name)
+            continue
+        key = "within noise of" if not v["excludes_zero"] else ("ahead of" if v["diff"] > 0 else "behind")
+        groups[key].append(f"{name} {interval_cell(v).removesuffix(' *')}")
+    line = (f"{ref} ranks {order.index(ref) + 1} of {len(order)} at {setting} AP@{thr} (global sort, seed means); "
+            + "; ".join(f"{k} {', '.join(v)}" for k, v in groups.items() if v))
+    if missing:
+        line += f"; no difference for {', '.join(missing)}"
+    return line + "."
+
+
 def _mean(values) -> float | None:
     values = [v for v in values if v is not None]
     return sum(values) / len(values) if values else None
