@@ -321,4 +321,4 @@ def test_rank_summary_orders_rows_and_groups_them_by_their_interval():
     assert "behind top -8.00 [-10.00, -6.00]" in line and "no difference for new" in line
     # a row whose mean is above the reference's but whose interval holds zero is not "behind"
     diffs["top"] = diff(-8.0, -10.0, +0.5)
-    assert "within noise of top -8.00, near" in rank_summary(rows, "ref", diffs).replace(" [-10.00, +0.50]", "")
+    assert "within noise of top -8.00 [-10.00, +0.50], near -1.00" in rank_summary(rows, "ref", diffs)

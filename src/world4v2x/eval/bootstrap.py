@@ -105,9 +105,9 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     means; ``per_seed`` the pairs' own differences. With one pair this is ``paired_bootstrap``.
 
     Each result's AP is drawn once per replicate however many pairs it is in; ``memo``, a dict the
-    caller keeps (with the results it holds, which it keys by identity), carries those replicates
-    over to later calls with the same split, ``n_boot`` and ``seed`` (``table``: the reference row
-    against every other row). The same floats either way."""
+    caller keeps, carries those replicates over to later calls with the same split, ``n_boot`` and
+    ``seed`` (``table``: the reference row against every other row); it keys each result by
+    identity and keeps it alive. The same floats either way."""
     if not pairs:
         raise CompareError("no pair of results to compare")
     for res_a, res_b in pairs:
@@ -123,9 +123,9 @@ def pooled_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
     for k, t in enumerate(thr):
         def multiset(res):  # one per result and threshold; from the memo, its replicates come too
             key = ("ap", id(res), k, n_boot, seed, tuple(names))
-            if key not in memo:
-                memo[key] = _MultisetAP(_records(res["per_scenario"], names, k))
-            return memo[key]
+            if key not in memo:  # the result is kept with it, so that its id stays its own
+                memo[key] = (_MultisetAP(_records(res["per_scenario"], names, k)), res)
+            return memo[key][0]
 
         recs = [(multiset(a), multiset(b)) for a, b in pairs]
         out["ap"][t] = dict(zip(ORDERS, _pooled_intervals(recs, _MultisetAP.__call__, draws, level, memo)))
