@@ -66,7 +66,7 @@ def main() -> int:
         print("no CUDA device visible to PyTorch: run with --device cpu for the self-check", file=sys.stderr)
         return 2
     preset = "demo" if a.quick else "opv2v"
-    r, sec = run([py, str(HERE / "model_speed.py"), "--preset", preset, "--device", a.device, "--reps", "3" if a.quick else "10",
+    r, sec = run([py, str(HERE / "model_speed.py"), "--preset", preset, "--device", a.device, "--reps", "1" if a.quick else "10",
                   "--variants", "world4v2x,framewise,single" + ("" if a.quick else
                                                                  ",maxfuse,late,early,attfuse,v2xvit,where2comm,"
                                                                  "select2col,ermvp,cost,confidence_v2x"),

@@ -223,7 +223,7 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
     assert main(["-q", "eval", str(ck), "--data", str(tiny_data), "--out", str(tmp_path / "ev"), "--max-frames", "6"]) == 0
     capsys.readouterr()
-    assert main(["-q", "table", f"a={tmp_path / 'ev'}", f"b={tmp_path / 'ev' / 'results.json'}", "--ref", "a"]) == 0
+    assert main(["-q", "table", f"a={tmp_path / 'ev'}", f"b={tmp_path / 'ev' / 'results.json'}", "--ref", "a", "--n-boot", "20"]) == 0
     out = capsys.readouterr().out
     assert "global sort" in out and "local sort" in out and "| b |" in out and "MB/frame" in out
     assert "| b | +0.00 [+0.00, +0.00]" in out  # a row against itself
@@ -242,14 +242,14 @@ def test_table_assembles_table_one_from_results_files(tiny_data, tmp_path, capsy
     assert f"| b | 2 | " in out and f"| {ap7:.2f} (" in out and "| 12 | +0.00 [+0.00, +0.00] | +0.00 [+0.00, +0.00] |" in out
     assert "| a | 1 | " in out and " | - | - | - |" in out  # the reference: no latency entry, no difference
     capsys.readouterr()
-    assert main(["-q", "table", f"a={ev},{ev}", f"b={ev},{ev},{ev}", "--ref", "a"]) == 0  # 2 seeds against 3
+    assert main(["-q", "table", f"a={ev},{ev}", f"b={ev},{ev},{ev}", "--ref", "a", "--n-boot", "20"]) == 0  # 2 seeds against 3
     assert "| b | 3 | " in capsys.readouterr().out
     bench.write_text(json.dumps({"a (fp32)": {"ego_side_ms": 1}, "a (bf16)": {"ego_side_ms": 2}}))
     assert main(["-q", "table", f"a={ev}", "--latency", str(bench)]) == 2
     assert "several entries for 'a'" in capsys.readouterr().err
     # compare over several seeds: the same results twice per side give a zero mean difference
     capsys.readouterr()
-    assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev},{ev}"]) == 0
+    assert main(["-q", "compare", f"{ev},{ev}", f"{ev},{ev},{ev}", "--n-boot", "20"]) == 0
     out = capsys.readouterr().out
     assert "mean of 2 seeds" in out and "mean of 3 seeds" in out and "| 0.7 | global |" in out and "+0.00 | [+0.00, +0.00] | no |" in out
     assert "| flip rate % (lower is steadier) | - |" in out  # eval now writes per-scenario stability counts

@@ -7,6 +7,7 @@ without ``--force``; numeric arguments are range-checked where they are parsed."
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shutil
 from pathlib import Path
 
@@ -99,6 +100,8 @@ def test_a_reader_error_in_a_loader_worker_is_one_line(tiny_data, tiny_ckpt, tmp
     assert err.count("\n") == 1 and "Traceback" not in err and "DataLoader worker" not in err, err
     assert f"{stem}{suffix}" in err and match in err, err
     assert not (tmp_path / "ev" / "results.json").exists()
+    # the worker is stopped with the error, not left to the garbage collector (a 5 s join later)
+    assert not multiprocessing.active_children()
     # --verbose: the same error with the worker's traceback
     with pytest.raises(DatasetError):
         main(["-q", "-v", *args])

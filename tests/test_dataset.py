@@ -1,14 +1,16 @@
 import dataclasses
+import multiprocessing
 import os
 import shutil
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from world4v2x.config import DataConfig, WildConfig, load_config
 from world4v2x.data import (ClipDataset, CoopDataset, DatasetError, StreamDataset, collate, collate_clips, index_split,
-                            prepare_cache, voxelize)
+                            loader_iter, prepare_cache, voxelize)
 from world4v2x.geometry import pose_to_matrix
 
 DATA = DataConfig(eval_range=[-100, -40, -3, 100, 40, 1], use_cache=True)
@@ -296,3 +298,32 @@ def test_primed_source_hashes_reach_a_forked_loader_worker(tiny_data, monkeypatc
     monkeypatch.setattr(CoopDataset, "prime_for_workers", lambda self, n: 0)  # as before: the worker must hash
     with pytest.raises(RuntimeError, match="hashed a source file"):
         stream_in_a_worker()
+
+
+class _FailsAtOne(torch.utils.data.Dataset):
+    def __len__(self):
+        return 6
+
+    def __getitem__(self, i):
+        if i == 1:
+            raise DatasetError("frame 1: bad")
+        return i
+
+
+def test_loader_iter_stops_the_workers_when_a_worker_error_ends_the_loop():
+    """A worker's error ends the loop with that error, and the worker is gone as the block ends
+    (a plain loop leaves it to the garbage collector, which then waits 5 s to kill it)."""
+    loader = torch.utils.data.DataLoader(_FailsAtOne(), batch_size=None, num_workers=1)
+    seen = []
+    with pytest.raises(DatasetError, match="frame 1: bad"):
+        with loader_iter(loader) as it:
+            for x in it:
+                seen.append(int(x))
+    assert seen == [0]
+    assert not multiprocessing.active_children()
+    # a loop ended by the caller stops them too, and a loop that runs out leaves none
+    with loader_iter(torch.utils.data.DataLoader(list(range(6)), batch_size=None, num_workers=1)) as it:
+        assert int(next(it)) == 0
+    assert not multiprocessing.active_children()
+    with loader_iter(torch.utils.data.DataLoader(list(range(3)), batch_size=None)) as it:
+        assert [int(x) for x in it] == [0, 1, 2]

@@ -7,6 +7,7 @@ pairwise transforms ``(B, L, L, 4, 4)`` from the transmitted (noisy, delayed) po
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,3 +288,22 @@ class StreamDataset(torch.utils.data.Dataset):
         s = self.base.sample(scn, t, ego, self.wild)
         rng = draw_rng(self.wild.seed, scn.name, t, ego, PURPOSE_VOXEL)
         return prepare_frame(s, self.cfg, rng)
+
+
+@contextmanager
+def loader_iter(loader: torch.utils.data.DataLoader):
+    """``with loader_iter(loader) as it: for x in it: ...``: the loader's iterator, whose worker
+    processes are stopped as the block ends, whatever ends it.
+
+    A worker's error is re-raised in a frame that holds the iterator in a reference cycle, so a
+    plain ``for x in loader`` leaves the workers running after the error until the cyclic
+    garbage collector frees the iterator; shut down from there, each worker misses its stop
+    signal and is joined for torch's 5 s timeout before it is killed (a stall at some later,
+    unrelated line of an API caller's program). Stopped here, they exit at once."""
+    it = iter(loader)
+    try:
+        yield it
+    finally:
+        stop = getattr(it, "_shutdown_workers", None)  # only the multiprocessing iterator has workers
+        if stop is not None:
+            stop()

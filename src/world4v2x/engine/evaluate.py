@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..config import Config, WildConfig
-from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays
+from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays, loader_iter
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
 from ..eval.ghosts import ghost_rate
 from ..data.dataset import GT_CLASSES, WORLD_STATE_FILE
@@ -48,22 +48,24 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
                                          collate_fn=_identity, generator=torch.Generator().manual_seed(0))
     frames, nbytes, lat = [], [], []
     gate = EvidenceGate(cfg)
-    for fin in tqdm(loader, total=len(ds), desc=f"eval {split}/{wild.setting}", disable=not progress, leave=False):
-        batch = collate([fin]).to(dev)
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        t0 = time.perf_counter()
-        out = net.step(batch)
-        (boxes, scores), = boxes_from_output(out, net, cfg, gate, batch)
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-        lat.append(1000.0 * (time.perf_counter() - t0))
-        nbytes.append(frame_bytes(out.messages[0]) + gate.message_bytes(0))
-        frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
-                       "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
-                       "agent_ids": [int(a) for a in fin.agent_ids]})
-        if keep_outputs is not None:
-            keep_outputs(fin, out, boxes, scores)
+    with loader_iter(loader) as frame_iter:
+        for fin in tqdm(frame_iter, total=len(ds), desc=f"eval {split}/{wild.setting}", disable=not progress,
+                        leave=False):
+            batch = collate([fin]).to(dev)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            t0 = time.perf_counter()
+            out = net.step(batch)
+            (boxes, scores), = boxes_from_output(out, net, cfg, gate, batch)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            lat.append(1000.0 * (time.perf_counter() - t0))
+            nbytes.append(frame_bytes(out.messages[0]) + gate.message_bytes(0))
+            frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
+                           "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
+                           "agent_ids": [int(a) for a in fin.agent_ids]})
+            if keep_outputs is not None:
+                keep_outputs(fin, out, boxes, scores)
     attach_world(frames, base)
     return {"frames": frames, "bytes": nbytes, "latency_ms": lat, "dataset": str(base.root), "stats": dict(base.stats)}
 

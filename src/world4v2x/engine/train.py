@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 
 from ..config import Config, save_config
-from ..data import ClipDataset, CoopDataset, DatasetError, LaneClipDataset, collate_clips
+from ..data import ClipDataset, CoopDataset, DatasetError, LaneClipDataset, collate_clips, loader_iter
 from ..models import build_model
 from ..models.outputs import WorldState
 from ..precision import describe as describe_precision
@@ -249,31 +249,32 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         loader = torch.utils.data.DataLoader(clips, batch_sampler=mine, collate_fn=collate_clips,
                                              num_workers=cfg.train.num_workers,
                                              generator=torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch))
-        for steps in loader:
-            steps = [b.to(device) for b in steps]
-            for g in opt.param_groups:
-                g["lr"] = get_lr(step, total, cfg)
-            model.train()
-            terms = train_step(runner, opt, steps, model, cfg)
-            objective.state_in = objective.state_out
-            step += 1
-            last_loss = float(terms["total"].detach())
-            if rank == 0:
-                bar.update(1)
-                bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
-                if step % cfg.train.log_every == 0 or step == stop_at:
-                    for k, v in terms.items():
-                        writer.add_scalar(f"loss/{k}", float(v.detach()), step)
-                    writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
-                if step % cfg.train.ckpt_every == 0 and step < stop_at:
-                    save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best,
-                                    extra=_carried(objective))
-                if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
-                    best = _validate(model, cfg, out, writer, step, best, opt, epoch)
-            if max_minutes and time.time() - t_start > 60 * max_minutes:
-                log.warning("time budget of %.1f min reached at step %d of %d", max_minutes, step, total)
-                out_of_time = True
-                break
+        with loader_iter(loader) as clip_iter:
+            for steps in clip_iter:
+                steps = [b.to(device) for b in steps]
+                for g in opt.param_groups:
+                    g["lr"] = get_lr(step, total, cfg)
+                model.train()
+                terms = train_step(runner, opt, steps, model, cfg)
+                objective.state_in = objective.state_out
+                step += 1
+                last_loss = float(terms["total"].detach())
+                if rank == 0:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+                    if step % cfg.train.log_every == 0 or step == stop_at:
+                        for k, v in terms.items():
+                            writer.add_scalar(f"loss/{k}", float(v.detach()), step)
+                        writer.add_scalar("lr", opt.param_groups[0]["lr"], step)
+                    if step % cfg.train.ckpt_every == 0 and step < stop_at:
+                        save_checkpoint(out / "latest.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best,
+                                        extra=_carried(objective))
+                    if validate and cfg.train.eval_every and step % cfg.train.eval_every == 0 and step < stop_at:
+                        best = _validate(model, cfg, out, writer, step, best, opt, epoch)
+                if max_minutes and time.time() - t_start > 60 * max_minutes:
+                    log.warning("time budget of %.1f min reached at step %d of %d", max_minutes, step, total)
+                    out_of_time = True
+                    break
     bar.close()
     info = {"steps": step, "total_steps": total, "minutes": (time.time() - t_start) / 60, "last_loss": last_loss}
     if rank == 0:
