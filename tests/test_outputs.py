@@ -213,3 +213,53 @@ def test_make_figures_adds_a_separate_bandwidth_run_to_the_job_curves(tmp_path):
     (extra / "bandwidth.json").write_text("{}")
     with pytest.raises(SystemExit, match="not the bandwidth.json"):
         mf.job_figures(job, out, [extra])
+
+
+def test_framewise_confirm_drops_unconfirmed_current_boxes_and_keeps_memory_only_ones(tmp_path):
+    """scripts/framewise_confirm.py: a box of the gated run that the one-frame gate also kept (a
+    return behind it now) stays only where the frame-wise run reports a box within the radius; a
+    box only the window's gate kept (the memory's) stays as it is; the result reads back as
+    predictions, with what was combined in its context."""
+    import importlib.util
+    from pathlib import Path
+
+    from world4v2x.eval.predictions import load_predictions, save_predictions
+
+    spec = importlib.util.spec_from_file_location("framewise_confirm", Path(__file__).parents[1] / "scripts" / "framewise_confirm.py")
+    fc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fc)
+
+    def box(x, y):
+        return [x, y, 0.0, 4.0, 1.8, 1.5, 0.0]
+
+    confirmed, unconfirmed, memory = box(10, 0), box(20, 5), box(-15, 3)
+    ctx = {"results": {"model": {"name": "m"}, "setting": {"setting": "async"}}}
+
+    def write(name, boxes, scores):
+        frames = [{"scenario": "s", "frame": 0, "ego_id": 1, "agent_ids": [1], "pred_boxes": np.array(boxes, float).reshape(-1, 7),
+                   "pred_scores": np.array(scores, float), "gt_boxes": np.array([confirmed]), "gt_ids": np.array([7]),
+                   "gt_class": None}]
+        save_predictions({"frames": frames, "bytes": [0.0], "latency_ms": [1.0]}, tmp_path / name / "predictions", "async",
+                         ctx, {"s": ["000068"]})
+
+    write("gated", [confirmed, unconfirmed, memory], [0.9, 0.8, 0.7])
+    write("current", [confirmed, unconfirmed], [0.9, 0.8])
+    write("framewise", [box(10.5, 0.5), box(23, 5)], [0.6, 0.9])  # 0.7 m from one, 3 m from the other
+    import sys
+
+    argv = sys.argv
+    sys.argv = ["framewise_confirm.py", *(str(tmp_path / n) for n in ("gated", "current", "framewise")),
+                "--out", str(tmp_path / "out"), "--radius", "2"]
+    try:
+        assert fc.main() == 0
+    finally:
+        sys.argv = argv
+    got = load_predictions(tmp_path / "out" / "predictions" / "async")
+    np.testing.assert_allclose(got["frames"][0]["pred_boxes"], [confirmed, memory])
+    np.testing.assert_allclose(got["frames"][0]["pred_scores"], [0.9, 0.7], rtol=1e-6)
+    assert got["context"]["results"]["model"]["framewise_confirm"]["radius"] == 2.0
+    # the frame-wise box must be reported at --min-score: above its score, the confirmed box goes too
+    frames, counts = fc.combine(*(load_predictions(tmp_path / n / "predictions" / "async") for n in ("gated", "current", "framewise")),
+                                radius=2.0, min_score=0.65)
+    np.testing.assert_allclose(frames[0]["pred_boxes"], [memory])
+    assert counts == {"boxes": 3, "current": 2, "current_kept": 0, "memory_only": 1}
