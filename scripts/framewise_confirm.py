@@ -11,7 +11,7 @@ current box is kept only where the frame-wise model has a box of score >= --min-
 lies within --radius metres. The result is written as a predictions folder that ``world4v2x
 compare`` and ``table`` read as they read any other:
 
-    python scripts/framewise_confirm.py RUN_K RUN_K1 RUN_M3 --out OUT [--radius 1.0] [--min-score 0.1]
+    python scripts/framewise_confirm.py RUN_K RUN_K1 RUN_M3 --out OUT [--radius 2.0] [--min-score 0.2]
     world4v2x compare OUT/predictions/async RUN_M3/predictions/async
 """
 
@@ -74,8 +74,8 @@ def main() -> int:
     ap.add_argument("framewise", type=Path, help="a frame-wise model (Model 3)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--setting", default="async")
-    ap.add_argument("--radius", type=float, default=1.0, help="metres between centres (default 1.0)")
-    ap.add_argument("--min-score", type=float, default=0.1, help="the frame-wise box's score (default 0.1)")
+    ap.add_argument("--radius", type=float, default=2.0, help="metres between centres (default 2.0, picked on the demo validation split)")
+    ap.add_argument("--min-score", type=float, default=0.2, help="the frame-wise box's score (default 0.2, its report threshold)")
     a = ap.parse_args()
     runs = [load_predictions(_setting_folder(r, a.setting)) for r in (a.gated, a.current, a.framewise)]
     frames, counts = combine(*runs, a.radius, a.min_score)
