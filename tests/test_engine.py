@@ -276,3 +276,26 @@ def test_streaming_training_resumes_exactly_with_its_carried_memory(tiny_data, t
     from world4v2x.engine.export import export
     export(tmp_path / "a" / "latest.pt", tmp_path / "shipped.pt")
     assert "carried_memory" not in load_checkpoint(tmp_path / "shipped.pt")["extra"]  # not shipped with the weights
+
+
+def test_trainable_trains_the_named_modules_alone_and_the_rest_runs_as_at_inference(tiny_data, tmp_path):
+    """``train.trainable: [current_head]`` on a warm start: every other weight and every BatchNorm
+    statistic stays the start's, bit for bit; the current-frame heatmap trains and has a loss."""
+    from world4v2x.config import ConfigError
+
+    cfg = _cfg(tiny_data, "model.head.current=true")
+    torch.manual_seed(0)
+    start = save_checkpoint(tmp_path / "start.pt", model=build_model(load_config("tiny", [f"data.root={tiny_data}"])), cfg=cfg)
+    probe = _cfg(tiny_data, "model.head.current=true", f"train.init_from={start}", "train.trainable=[current_head]",
+                 "train.max_steps=2")
+    train(probe, tmp_path / "p", progress=False, validate=False)
+    before, after = load_checkpoint(start)["model"], load_checkpoint(tmp_path / "p" / "latest.pt")["model"]
+    assert set(after) - set(before) == {k for k in after if k.startswith("current_head.")} != set()
+    for k in before:
+        assert torch.equal(before[k], after[k]), k
+    torch.manual_seed(probe.train.seed)  # what train() drew the new head's weights from
+    fresh = build_model(probe).current_head.state_dict()
+    assert any(not torch.equal(fresh[k], after[f"current_head.{k}"]) for k in fresh if k.endswith("weight"))
+    with pytest.raises(ConfigError, match="train.trainable.*no module 'nope'.*current_head"):
+        train(_cfg(tiny_data, "train.trainable=[nope]", "model.head.current=true"), tmp_path / "q", progress=False,
+              validate=False)

@@ -111,6 +111,7 @@ def test_eval_with_the_gate_drops_detections_and_counts_the_occupancy_grids(tiny
                      str(tmp_path / name), "post.score_threshold=0.01"] + extra) == 0
         res[name] = json.loads((tmp_path / name / "results.json").read_text())["sync"]
     assert 0 < res["gated"]["num_pred"] < res["plain"]["num_pred"]
+    assert res["gated"]["post"]["evidence_frames"] == 1 and res["plain"]["post"]["evidence_frames"] == 0  # stated
     grid = EvidenceGate(load_config("tiny", ["post.evidence_frames=1"])).bytes_per_message()
     mb = {k: r["communication"]["mean_mb_per_frame"] for k, r in res.items()}
     assert mb["gated"] > mb["plain"] and (mb["gated"] - mb["plain"]) * 2**20 <= 4 * grid + 1e-6
@@ -161,3 +162,74 @@ def test_evidence_memory_clears_the_memory_where_the_gate_finds_nothing(tiny_dat
     assert forget_unobserved(frame_wise, gate) == 0
     with pytest.raises(ValueError, match="torch backend"):
         forget_unobserved(SimpleNamespace(stateful=True), gate)
+
+
+def test_the_gate_tells_the_current_frame_from_its_window():
+    gate = _gate(frames=3)
+    gate.observe(_batch([[[10.2, 5.0, -1.0]]], [np.eye(4)], start=True))
+    assert gate.keep(0, _box(10.2, 5.0), now=True)[0]
+    gate.observe(_batch([[[-9.8, 5.0, -1.0]]], [np.eye(4)]))
+    # the first return is the window's only: evidence, but not of the current frame
+    assert gate.keep(0, _box(10.2, 5.0))[0] and not gate.keep(0, _box(10.2, 5.0), now=True)[0]
+    assert gate.keep(0, _box(-9.8, 5.0), now=True)[0]
+
+
+def test_peak_within_reads_the_highest_cell_within_the_radius():
+    from world4v2x.eval.evidence import peak_within
+    from world4v2x.models.heads import BEVGrid
+
+    grid = BEVGrid(0.0, 0.0, 1.0, 1.0, 10, 10)
+    prob = np.zeros((10, 10))
+    prob[5, 7] = 0.9  # the cell whose centre is (7.5, 5.5)
+    prob[0, 0] = 0.3
+    got = peak_within(prob, grid, np.array([[7.5, 7.4], [7.5, 7.6], [0.1, 0.1], [-5.0, -5.0]]), 2.0)
+    np.testing.assert_allclose(got, [0.9, 0.0, 0.3, 0.0])  # 1.9 m away, 2.1 m away, own cell, off the map
+    np.testing.assert_allclose(peak_within(prob, grid, np.array([[7.9, 5.1]]), 0.0), [0.9])  # radius 0: its own cell
+    assert peak_within(prob, grid, np.zeros((0, 2)), 2.0).shape == (0,)
+
+
+def _scripted_output(boxes, logits):
+    """A stand-in network and output for ``boxes_from_output``: every frame decodes ``boxes``
+    (score 0.9 each) and carries the current-frame heatmap ``logits`` (H, W) on the demo grid."""
+    from world4v2x.models.heads import BEVGrid
+
+    cfg = load_config("demo")
+    r, (cx, cy), (h, w) = cfg.data.lidar_range, cfg.bev_cell, cfg.bev_shape
+    b = torch.tensor(np.concatenate(boxes), dtype=torch.float32)
+    net = SimpleNamespace(decode=lambda out: [(b, torch.full((len(b),), 0.9))], grid=BEVGrid(r[0], r[1], cx, cy, h, w))
+    return net, SimpleNamespace(current=torch.as_tensor(logits, dtype=torch.float32)[None, None])
+
+
+def test_confirmation_drops_the_current_boxes_the_current_heatmap_does_not_hold():
+    from world4v2x.engine.inference import boxes_from_output
+
+    cfg = load_config("demo", ["model.head.current=true", "post.evidence_frames=3", "post.confirm_score=0.5",
+                               "post.evidence_dilation=0.8"])
+    car = lambda x, y: np.array([[x, y, -1.0, 4.0, 1.8, 1.5, 0.0]])  # noqa: E731
+    boxes = [car(10.2, 5.0), car(-9.8, 5.0), car(30.2, -10.0)]
+    h, w = cfg.bev_shape
+    low = np.full((h, w), -6.0)
+    net, out = _scripted_output(boxes, low)
+    gate = EvidenceGate(cfg)
+    # frame 1: returns at both first boxes; frame 2: at the first only. The third box never has one
+    boxes_from_output(out, net, cfg, gate, _batch([[[10.2, 5.0, -1.0], [-9.8, 5.0, -1.0]]], [np.eye(4)], start=True))
+    kept, _ = boxes_from_output(out, net, cfg, gate, _batch([[[10.2, 5.0, -1.0]]], [np.eye(4)]))[0]
+    # the current box is not confirmed by the low heatmap; the memory's box (no return now) stays
+    np.testing.assert_allclose(kept[:, :2], [[-9.8, 5.0]], atol=1e-5)
+    # the current heatmap high near the first box (1.2 m from its centre, inside the radius): kept too
+    high = low.copy()
+    g = net.grid
+    high[int((5.0 - g.ymin) / g.cell_y), int((11.4 - g.xmin) / g.cell_x)] = 6.0
+    net, out = _scripted_output(boxes, high)
+    kept, _ = boxes_from_output(out, net, cfg, gate, _batch([[[10.2, 5.0, -1.0]]], [np.eye(4)]))[0]
+    assert sorted(kept[:, 0].round(1).tolist()) == [-9.8, 10.2]
+    # the settings are checked, and a model without the heatmap is a clear error
+    for bad in (["post.evidence_frames=3", "post.confirm_score=0.5"], ["model.head.current=true", "post.confirm_score=0.5"]):
+        with pytest.raises(ConfigError, match="post.confirm_score"):
+            load_config("demo", bad)
+    with pytest.raises(ConfigError, match="post.confirm_radius"):
+        load_config("demo", ["post.confirm_radius=0"])
+    with pytest.raises(ValueError, match="no current-frame heatmap"):
+        boxes_from_output(SimpleNamespace(current=None), net, cfg, gate, _batch([np.zeros((0, 3))], [np.eye(4)]))
+    with pytest.raises(ValueError, match="enabled gate"):
+        boxes_from_output(out, net, cfg, None, _batch([np.zeros((0, 3))], [np.eye(4)]))

@@ -155,6 +155,10 @@ class HeadConfig:
     min_overlap: float = 0.1
     min_radius: int = 2
     top_k: int = 100
+    # a second heatmap on the current aggregation X^ (what a frame-wise model's head sees: no
+    # memory enters it), trained beside the main head on the same targets: an objectness score the
+    # memory cannot inflate, which post.confirm_score reads
+    current: bool = False
 
 
 @dataclass
@@ -273,6 +277,12 @@ class PostConfig:
     # evidence: a belief with no return behind it for evidence_frames frames is forgotten, not
     # only hidden from the output (needs evidence_frames > 0)
     evidence_memory: bool = False
+    # confirmation by the current-frame objectness (model.head.current): a detection with a return
+    # behind it in the current frame (the gate's last frame) is kept only where the current
+    # heatmap reaches confirm_score within confirm_radius metres of its centre; a detection with
+    # evidence earlier in the window only is the memory's and is kept. 0: off
+    confirm_score: float = 0.0
+    confirm_radius: float = 2.0
 
 
 @dataclass
@@ -309,6 +319,10 @@ class TrainConfig:
     # meets memories as old as the scenario, as the test stream does; a lane's next scenario starts
     # empty. Replaces the burn-in (needs burn_in_frames 0); models without a memory ignore it
     carry_memory: bool = False
+    # the modules that train (top-level names of the model, e.g. [current_head]); the rest is
+    # frozen and runs as at inference (eval mode: running BatchNorm statistics, the noise-free
+    # reverse chain). Empty: every parameter trains
+    trainable: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -411,6 +425,10 @@ class Config:
         if self.post.evidence_memory and self.post.evidence_frames <= 0:
             raise ConfigError(f"{where}: post.evidence_memory clears the memory where the evidence gate finds nothing; "
                               f"it needs post.evidence_frames > 0, got {self.post.evidence_frames}")
+        if self.post.confirm_score > 0 and (self.post.evidence_frames <= 0 or not self.model.head.current):
+            raise ConfigError(f"{where}: post.confirm_score confirms the detections with a return behind them now (the "
+                              f"evidence gate's last frame) by the current-frame heatmap; it needs post.evidence_frames > 0 "
+                              f"(got {self.post.evidence_frames}) and model.head.current: true (got {self.model.head.current})")
 
 
     # (key, lowest, highest, lowest included): every numeric value is also checked to be finite
@@ -438,6 +456,7 @@ class Config:
         ("post.score_threshold", 0.0, 1.0, True), ("post.nms_iou", 0.0, 1.0, True), ("post.nms_pre", 1, None, True),
         ("post.max_detections", 1, None, True), ("post.max_box_size", 0.0, None, False),
         ("post.evidence_frames", 0, None, True), ("post.evidence_dilation", 0.0, None, True),
+        ("post.confirm_score", 0.0, 1.0, True), ("post.confirm_radius", 0.0, None, False),
         ("train.lr", 0.0, None, False), ("train.weight_decay", 0.0, None, True), ("train.batch_size", 1, None, True),
         ("train.epochs", 1, None, True), ("train.max_steps", 0, None, True), ("train.warmup_steps", 0, None, True),
         ("train.grad_clip", 0.0, None, True), ("train.num_workers", 0, None, True),

@@ -220,6 +220,8 @@ def run_context(run: dict, cfg: Config, wild: WildConfig, split: str, model_desc
         "ap_orders": {"local": "per-frame lists concatenated in frame order (OpenCOOD default, OPV2V paper)",
                       "global": "all detections of the split sorted by score (standard)"},
         "model": model_desc,
+        # the post-processing that made the boxes (score threshold, NMS, evidence gate, confirmation)
+        "post": dataclasses.asdict(cfg.post),
         "loader_stats": run["stats"],
     }
 

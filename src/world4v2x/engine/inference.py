@@ -10,7 +10,7 @@ import torch.nn as nn
 
 from ..config import Config, ConfigError, config_from_dict, config_to_dict, merge_dicts, parse_overrides
 from ..eval import postprocess
-from ..eval.evidence import EvidenceGate
+from ..eval.evidence import EvidenceGate, peak_within
 from ..models import build_model
 from ..models.compositions import ego_only
 from ..precision import use_channels_last
@@ -121,11 +121,22 @@ def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
     """ModelOutput -> per sample post-processed (boxes, scores) in the ego frame (NumPy).
 
     ``gate``: the stream's ``EvidenceGate`` (``post.evidence_frames`` > 0), fed ``batch`` (the
-    frame's input) here, once per frame; the boxes without evidence are dropped."""
+    frame's input) here, once per frame; the boxes without evidence are dropped. With
+    ``post.confirm_score`` > 0 the boxes with evidence in the current frame are kept only where
+    the current-frame heatmap (``model.head.current``) reaches it within ``post.confirm_radius``."""
     p = cfg.post
     res = []
     net = model.module if hasattr(model, "module") else model
     raw = net.decode(out)
+    confirm = None
+    if p.confirm_score > 0:
+        if getattr(out, "current", None) is None:
+            raise ValueError("post.confirm_score: this model's output has no current-frame heatmap (a checkpoint "
+                             "trained with model.head.current: true, run by the torch backend)")
+        if gate is None or not gate.enabled:
+            raise ValueError("post.confirm_score: the confirmation reads the evidence gate's current frame; "
+                             "it needs the stream's enabled gate (post.evidence_frames > 0)")
+        confirm = torch.sigmoid(out.current.detach().float())[:, 0].cpu().numpy()
     if gate is not None and gate.enabled:
         if batch is None:
             raise ValueError("boxes_from_output: an enabled evidence gate needs the frame's batch")
@@ -140,6 +151,9 @@ def boxes_from_output(out, model, cfg: Config, gate: EvidenceGate | None = None,
         )
         if gate is not None and gate.enabled:
             k = gate.keep(i, b)
+            b, s = b[k], s[k]
+        if confirm is not None:  # the memory's own boxes (no return now) stay
+            k = ~gate.keep(i, b, now=True) | (peak_within(confirm[i], net.grid, b[:, :2], p.confirm_radius) >= p.confirm_score)
             b, s = b[k], s[k]
         res.append((b, s))
     return res

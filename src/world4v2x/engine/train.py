@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from ..config import Config, save_config
+from ..config import Config, ConfigError, save_config
 from ..data import ClipDataset, CoopDataset, DatasetError, LaneClipDataset, collate_clips, loader_iter
 from ..models import build_model
 from ..models.outputs import WorldState
@@ -93,7 +93,8 @@ class ClipObjective(nn.Module):
                     for batch in warm:
                         state = net(batch, state).state
             finally:
-                net.train(was_training)
+                if was_training:
+                    train_mode(net, self.cfg)
             state = state.detach()
         elif carries_memory(self.cfg, net):
             state = self.state_in
@@ -115,11 +116,38 @@ class ClipObjective(nn.Module):
         return terms
 
 
+def freeze(model: nn.Module, cfg: Config) -> None:
+    """``train.trainable``: every parameter outside the named modules stops requiring a gradient.
+    Raises ConfigError naming a module the model does not have."""
+    names = cfg.train.trainable
+    if not names:
+        return
+    children = dict(model.named_children())
+    for n in names:
+        if n not in children or not any(True for _ in children[n].parameters()):
+            have = sorted(k for k, c in children.items() if any(True for _ in c.parameters()))
+            raise ConfigError(f"train.trainable: the model has no module '{n}' with parameters; its modules: {', '.join(have)}")
+    for n, c in children.items():
+        c.requires_grad_(n in names)
+
+
+def train_mode(model: nn.Module, cfg: Config) -> nn.Module:
+    """``model.train()``, but with ``train.trainable`` only the named modules: the frozen rest
+    runs as at inference (running BatchNorm statistics, the noise-free reverse chain)."""
+    if not cfg.train.trainable:
+        return model.train()
+    model.eval()
+    for n in cfg.train.trainable:
+        getattr(model, n).train()
+    return model
+
+
 def make_optimizer(model: nn.Module, cfg: Config) -> torch.optim.Optimizer:
-    """Adam over every parameter, with ``train.lr`` and ``train.weight_decay``. The fused
-    implementation (one kernel over all parameters, on CPUs and GPUs) where every parameter is a
-    float tensor on one CPU or CUDA device; the per-parameter loop otherwise."""
-    params = list(model.parameters())
+    """Adam over every parameter that trains (``train.trainable``), with ``train.lr`` and
+    ``train.weight_decay``. The fused implementation (one kernel over all parameters, on CPUs and
+    GPUs) where every parameter is a float tensor on one CPU or CUDA device; the per-parameter
+    loop otherwise."""
+    params = [p for p in model.parameters() if p.requires_grad]
     devs = {p.device.type for p in params}
     fused = len(devs) == 1 and devs <= {"cpu", "cuda"} and all(p.is_floating_point() for p in params)
     return torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, fused=fused or None)
@@ -182,6 +210,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
         loaded, fresh = init_from_checkpoint(model, cfg.train.init_from)
         log.info("warm start from %s: %d weights loaded, %d initialised (%s)", cfg.train.init_from, len(loaded),
                  len(fresh), ", ".join(sorted({k.split(".")[0] for k in fresh})) or "none")
+    freeze(model, cfg)
     to_memory_format(model, cfg, device)
     log.info("precision %s on %s", describe_precision(cfg.compute.precision, device), device)
     objective = ClipObjective(model, cfg)
@@ -254,7 +283,7 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
                 steps = [b.to(device) for b in steps]
                 for g in opt.param_groups:
                     g["lr"] = get_lr(step, total, cfg)
-                model.train()
+                train_mode(model, cfg)
                 terms = train_step(runner, opt, steps, model, cfg)
                 objective.state_in = objective.state_out
                 step += 1
@@ -313,5 +342,5 @@ def _validate(model, cfg, out: Path, writer, step, best, opt, epoch):
     if best is None or score > best:
         best = score
         save_checkpoint(out / "best.pt", model=model, cfg=cfg, optimizer=opt, step=step, epoch=epoch, best=best)
-    model.train()
+    train_mode(model, cfg)
     return best

@@ -67,6 +67,7 @@ class EvidenceGate:
         self.shape = (int(round((r[4] - r[1]) / self.cell[1])), int(round((r[3] - r[0]) / self.cell[0])))  # (H, W)
         self._past: dict = {}  # sample index -> ((scenario, ego), [(N, 2) ego-frame cell centres, oldest first])
         self._maps: list = []
+        self._now: list = []  # per sample: the evidence of the current frame alone
         self._senders: list = []  # per sample: the agents besides the ego whose grids were used
 
     @property
@@ -78,7 +79,7 @@ class EvidenceGate:
         return (self.shape[0] * self.shape[1] + 7) // 8 if self.enabled else 0
 
     def reset(self) -> None:
-        self._past, self._maps, self._senders = {}, [], []
+        self._past, self._maps, self._now, self._senders = {}, [], [], []
 
     def message_bytes(self, sample: int = 0) -> int:
         """What the occupancy grids added to this frame's messages of ``sample`` (none from an ego
@@ -105,7 +106,7 @@ class EvidenceGate:
         starts = batch.scenario_start.detach().cpu().numpy()
         valid = np.arange(pillars.shape[1])[None, :] < counts[:, None]
         first = 0
-        self._maps, self._senders = [], []
+        self._maps, self._now, self._senders = [], [], []
         for b, n in enumerate(batch.record_len.tolist()):
             key = (batch.scenario[b], batch.ego_id[b])
             prev_key, window = self._past.get(b, (None, []))
@@ -125,23 +126,48 @@ class EvidenceGate:
             self._senders.append(n - 1)
             window = (window + [self._cells(np.concatenate(pts) if pts else np.zeros((0, 2)))])[-self.frames:]
             self._past[b] = (key, window)
-            grid = np.zeros(self.shape, bool)
-            if window:
-                c = np.concatenate(window)
-                ix, iy, ok = grid_index(c[:, 0], c[:, 1], self.origin, self.cell, self.shape)
-                grid[iy[ok], ix[ok]] = True
-            self._maps.append(_dilate(grid, self.steps))
+            self._maps.append(self._grid(window))
+            self._now.append(self._grid(window[-1:]))
+
+    def _grid(self, window: list) -> np.ndarray:
+        """The dilated (H, W) evidence map of a list of cell-centre arrays."""
+        grid = np.zeros(self.shape, bool)
+        if window:
+            c = np.concatenate(window)
+            ix, iy, ok = grid_index(c[:, 0], c[:, 1], self.origin, self.cell, self.shape)
+            grid[iy[ok], ix[ok]] = True
+        return _dilate(grid, self.steps)
 
     def evidence_map(self, sample: int = 0) -> np.ndarray:
         """(H, W) bool on the pillar grid, ego frame: where a detection finds evidence."""
         return self._maps[sample]
 
-    def keep(self, sample: int, boxes: np.ndarray) -> np.ndarray:
-        """(N,) bool: the boxes (N, 7; ego frame) with evidence on their footprint."""
+    def keep(self, sample: int, boxes: np.ndarray, now: bool = False) -> np.ndarray:
+        """(N,) bool: the boxes (N, 7; ego frame) with evidence on their footprint in the window
+        (``now``: in the current frame alone)."""
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
         if not self.enabled or not len(b):
             return np.ones(len(b), bool)
         ix, iy, ok = grid_index(*footprint_points(b), self.origin, self.cell, self.shape)
         hit = np.zeros(ix.shape, bool)
-        hit[ok] = self._maps[sample][iy[ok], ix[ok]]
+        hit[ok] = (self._now if now else self._maps)[sample][iy[ok], ix[ok]]
         return hit.any(axis=1)
+
+
+def peak_within(prob: np.ndarray, grid, xy: np.ndarray, radius: float) -> np.ndarray:
+    """The highest value of a BEV map ``prob`` (H, W) on ``grid`` (a ``BEVGrid``) over the cells
+    whose centre lies within ``radius`` metres of each point ``xy`` (N, 2), and the point's own
+    cell; 0 for a point off the map."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    rx, ry = int(np.ceil(radius / grid.cell_x)), int(np.ceil(radius / grid.cell_y))
+    dx, dy = np.meshgrid(np.arange(-rx, rx + 1), np.arange(-ry, ry + 1))
+    dx, dy = dx.ravel(), dy.ravel()
+    ix = np.floor((xy[:, 0] - grid.xmin) / grid.cell_x).astype(np.int64)
+    iy = np.floor((xy[:, 1] - grid.ymin) / grid.cell_y).astype(np.int64)
+    cx, cy = ix[:, None] + dx[None], iy[:, None] + dy[None]  # (N, cells)
+    d2 = ((grid.xmin + (cx + 0.5) * grid.cell_x - xy[:, :1]) ** 2 + (grid.ymin + (cy + 0.5) * grid.cell_y - xy[:, 1:]) ** 2)
+    ok = (cx >= 0) & (cx < grid.width) & (cy >= 0) & (cy < grid.height)
+    ok &= (d2 <= radius**2) | ((dx == 0) & (dy == 0))[None]
+    val = np.zeros(cx.shape)
+    val[ok] = prob[cy[ok], cx[ok]]
+    return val.max(axis=1) if len(xy) else np.zeros(0)

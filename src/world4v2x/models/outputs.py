@@ -66,3 +66,5 @@ class ModelOutput:
     # late fusion only: per sample (boxes (K, 7), scores (K,)) of all agents in the ego frame,
     # before NMS; evaluation post-processes these instead of decoding ``maps``
     boxes: list | None = None
+    # with model.head.current: the current-frame heatmap logits (B, 1, H, W) on X^ (post.confirm_score)
+    current: torch.Tensor | None = None

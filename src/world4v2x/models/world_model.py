@@ -27,7 +27,7 @@ from .comm import CommContext, build_comm
 from .compositions import build_composition, ego_rows
 from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
-from .heads import BEVGrid, CenterPointHead
+from .heads import BEVGrid, CenterPointHead, heatmap_branch
 from .memory import TemporalConsistencyEncoder
 from .observability import SpatialObservabilityMask
 from .outputs import ModelOutput, WorldState
@@ -114,6 +114,8 @@ class World4V2X(nn.Module):
         self.head = CenterPointHead(in_channels=ch, channels=m.head.channels, min_overlap=m.head.min_overlap,
                                     min_radius=m.head.min_radius, loss_weights=dataclasses.asdict(cfg.loss),
                                     top_k=m.head.top_k)
+        # model.head.current: a heatmap on X^, which no memory enters (post.confirm_score reads it)
+        self.current_head = heatmap_branch(ch, m.head.channels) if m.head.current else None
         self.precision = cfg.compute.precision
         self.channels_last = cfg.compute.channels_last
         self._state: WorldState | None = None
@@ -122,8 +124,13 @@ class World4V2X(nn.Module):
     # ------------------------------------------------------------------------------------------
     def get_loss(self, out: "ModelOutput", batch: CoopBatch) -> dict:
         """One frame's training loss: the head's detection loss against the batch's GT, plus the
-        weighted denoising term where CDR reports one. A dict of terms with ``total``."""
-        loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid, batch.dc_boxes, batch.dc_mask)
+        weighted denoising term where CDR reports one and the current-frame heatmap's focal term
+        (``model.head.current``, the same targets). A dict of terms with ``total``."""
+        tg = self.head.assign(batch.gt_boxes, batch.gt_mask, self.grid, batch.dc_boxes, batch.dc_mask)
+        loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid, targets=tg)
+        if out.current is not None:
+            loss["current"] = self.head.heatmap_loss(out.current, tg)
+            loss["total"] = loss["total"] + loss["current"]
         if out.denoise_loss is not None:
             loss["denoise"] = self.cdr_cfg.denoise_loss_weight * out.denoise_loss
             loss["total"] = loss["total"] + loss["denoise"]
@@ -186,7 +193,12 @@ class World4V2X(nn.Module):
             carried = self.fed_back(x_hat, f) if self.tce is not None else None
             new_state = WorldState(hidden, carried, state.keys, hist, hvalid,
                                    comm.memory if comm.memory is not None else state.memory)
-        return ModelOutput(maps, x_hat, m_hat, belief, f, self.composition.messages(batch, comm.messages), new_state, denoise_loss)
+        current = None
+        if self.current_head is not None:
+            with self.timer("current head"):
+                current = self.current_head(x_hat).float()
+        return ModelOutput(maps, x_hat, m_hat, belief, f, self.composition.messages(batch, comm.messages), new_state,
+                           denoise_loss, current=current)
 
     def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ...losses import detection_loss
+from ...losses import detection_loss, gaussian_focal_loss
 from .decode import decode_boxes
 from .targets import BEVGrid, batch_targets
 
@@ -41,16 +41,37 @@ class CenterPointHead(nn.Module):
         that Where2comm-style communication computes on each agent's own map."""
         return self.heads["heatmap"](self.shared(x))
 
+    def assign(self, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid,
+               dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None) -> dict:
+        """Targets of padded GT boxes (B, G, 7) with mask (B, G) on ``grid`` (CornerNet radius,
+        ``min_overlap`` / ``min_radius``). Don't-care boxes (``dc_boxes`` (B, K, 7), ``dc_mask``)
+        take their heatmap footprint out of the negatives."""
+        return batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius,
+                             dc_boxes, dc_mask)
+
     def get_loss(self, maps: dict, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid,
-                 dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None) -> dict:
-        """The CenterPoint loss of ``maps`` against padded GT boxes (B, G, 7) with mask (B, G):
-        targets assigned on ``grid`` (CornerNet radius, ``min_overlap`` / ``min_radius``), then the
-        weighted focal + L1 terms; a dict of terms with ``total``. Don't-care boxes (``dc_boxes``
-        (B, K, 7), ``dc_mask``) take their heatmap footprint out of the negatives."""
-        tg = batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius,
-                           dc_boxes, dc_mask)
+                 dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None,
+                 targets: dict | None = None) -> dict:
+        """The CenterPoint loss of ``maps`` against the GT (``assign``; or ``targets`` assigned
+        already): the weighted focal + L1 terms, a dict of terms with ``total``."""
+        tg = targets if targets is not None else self.assign(gt_boxes, gt_mask, grid, dc_boxes, dc_mask)
         return detection_loss(maps, tg, **self.loss_weights)
+
+    def heatmap_loss(self, logits: torch.Tensor, targets: dict) -> torch.Tensor:
+        """The weighted focal term alone, for another heatmap (B, 1, H, W) on the same targets."""
+        ignore = targets["ignore"][:, None] if "ignore" in targets else None
+        return self.loss_weights["heatmap_weight"] * gaussian_focal_loss(logits, targets["heatmap"][:, None], ignore=ignore)
 
     def decode(self, maps: dict, grid: BEVGrid) -> list:
         """Raw maps -> per sample (boxes (K, 7), scores (K,)): the ``top_k`` heatmap peaks."""
         return decode_boxes(maps, grid, self.top_k)
+
+
+def heatmap_branch(in_channels: int, channels: int) -> nn.Sequential:
+    """A heatmap alone (the head's heatmap branch behind its shared conv): (B, D, H, W) -> (B, 1,
+    H, W) logits, with the focal-loss prior."""
+    net = nn.Sequential(nn.Conv2d(in_channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU(),
+                        nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU(),
+                        nn.Conv2d(channels, 1, 1))
+    nn.init.constant_(net[-1].bias, -2.19)
+    return net
