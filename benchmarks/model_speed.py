@@ -62,7 +62,8 @@ VARIANTS.update({m: {"demo": f"demo_{m}", "opv2v": m} for m in METHODS})
 # World4V2X on another row's aggregation and its controls (demo only), named as the main job's rows
 # (``engine.demo.ALL_ROWS``), so that ``world4v2x table --latency`` finds each row under its name
 VARIANTS.update({m: {"demo": f"demo_{c}"} for m, c in (("world4v2x_attention", "w_attention"), ("framewise_attention", "framewise_attention"),
-                                                       ("w_cost", "w_cost"), ("w_v2xvit", "w_v2xvit"))})
+                                                       ("w_cost", "w_cost"), ("w_v2xvit", "w_v2xvit"),
+                                                       ("world4v2x_current", "w_current"))})
 # OpenCOOD's AttFuse inference graph rebuilt for timing in the same run (benchmarks/opencood_ref.py),
 # in the layout our models run by (``precision.use_channels_last``)
 VARIANTS["opencood_attfuse_ref"] = {"opv2v": "opv2v_maxfuse"}

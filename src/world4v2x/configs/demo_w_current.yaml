@@ -15,7 +15,9 @@ train:
   burn_in_frames: 0
   epochs: 4
   lr: 0.001
+# the rule picked on the demo validation split (async): the highest AP@0.7 among the scores that
+# keep the ghosts at or below Model 3's (docs/experiments.md); the radius is the two-network rule's
 post:
   evidence_frames: 10
-  confirm_score: 0.2
+  confirm_score: 0.3
   confirm_radius: 2.0

@@ -42,6 +42,7 @@ DEMO_ROWS = {
     "framewise_attention": ("demo_framewise_attention", "Model 3 with attention aggregation (control)"),
     "w_cost": ("demo_w_cost", "SOM + TCE + CDR on CoST's communication and fusion (experiment; its control: cost)"),
     "w_v2xvit": ("demo_w_v2xvit", "SOM + TCE + CDR on V2X-ViT's fusion (experiment; its control: v2xvit)"),
+    "world4v2x_current": ("demo_w_current", "Model 0 with its boxes seen now confirmed by a current-frame heatmap on X^ (experiment; its control: framewise)"),
 }
 # The comparison methods of the paper's Table 1 and the field's classic rows (models/baselines),
 # trained with the same recipe (checkpoints/demo/README.md; its table gives each row's grid). CoST and
@@ -64,7 +65,7 @@ WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # under that change. The report prints these pairs besides every row against World4V2X.
 EXPERIMENT_PAIRS = (("world4v2x", "framewise"), ("world4v2x_coarse", "framewise_coarse"),
                     ("world4v2x_attention", "framewise_attention"), ("w_cost", "cost"),
-                    ("w_v2xvit", "v2xvit"))
+                    ("w_v2xvit", "v2xvit"), ("world4v2x_current", "framewise"))
 
 
 def world4v2x_reference(name: str, results: dict) -> str | None:
