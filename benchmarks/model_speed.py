@@ -75,6 +75,14 @@ VARIANTS.update({v + NCHW: VARIANTS[v] for v in ("world4v2x", "opencood_attfuse_
 # the variants the ONNX graphs cover (deploy.check_exportable)
 EXPORTABLE = ("world4v2x", "no_som", "no_tce", "no_cdr", "framewise", "maxfuse", "single", "early")
 PRESETS = {"opv2v": ("opv2v", 5, 16000), "demo": ("demo", 3, 3000)}
+# the table's stage columns in the order data flows through the model
+STAGES = ("encoder", "som", "communication", "fusion", "tce", "cdr", "head", "current head", "agent", "ego graph")
+
+
+def ordered_stages(names) -> list:
+    """The distinct stage names in ``STAGES`` order; a stage it does not name yet goes last, by
+    name, rather than failing the table."""
+    return sorted(set(names), key=lambda s: (STAGES.index(s) if s in STAGES else len(STAGES), s))
 
 
 def synthetic_batch(cfg, agents: int, pillars: int, frame: int, device, early: bool = False):
@@ -301,8 +309,7 @@ def main() -> int:
             print(r.stderr, file=sys.stderr)
             return 1
         res[f"{v} ({label})"] = json.loads(r.stdout.strip().splitlines()[-1])
-    order = ["encoder", "som", "communication", "fusion", "tce", "cdr", "head", "agent", "ego graph"]
-    stages = sorted({s for r in res.values() for s in r["stages_ms"]}, key=order.index)
+    stages = ordered_stages(s for r in res.values() for s in r["stages_ms"])
     print(f"preset {a.preset} on {a.device}, {a.threads} threads, median of {reps} streamed frames")
     print("| variant | whole scene ms | ego-side ms | peak RSS MB | params | MB sent | " + " | ".join(stages) + " |")
     print("|---" * (6 + len(stages)) + "|")

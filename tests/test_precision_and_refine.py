@@ -348,6 +348,13 @@ def test_gpu_check_runs_its_whole_path_on_a_cpu(tmp_path):
     assert set(got["train_speed"]) == {"tiny fp32", "tiny bf16"}
 
 
+def test_model_speed_orders_stages_as_data_flows_and_keeps_unknown_ones():
+    """The table's columns follow the model's stages; a stage a new row adds (the current-frame
+    heatmap) has its place, and one no list names yet goes last instead of failing the run."""
+    ms = _benchmark_module("model_speed")
+    assert ms.ordered_stages(["zz new", "head", "current head", "encoder", "head"]) == ["encoder", "head", "current head", "zz new"]
+
+
 def test_model_speed_times_every_table_row_under_the_rows_name():
     """``world4v2x table --latency`` looks a row up by its name: every row of the main job (but the
     1.6 m grid experiment) is a model_speed variant of that name, built from the row's own config."""
