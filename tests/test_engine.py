@@ -186,6 +186,20 @@ def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
     assert short["framewise_pre"].overrides == ("train.epochs=3",) and short["single"].overrides[0] == "train.epochs=2"
 
 
+def test_main_job_rows_are_all_on_the_presets_grid():
+    """Without --rows the main job evaluates every row but the 1.6 m grid experiment's pair, so each
+    row is compared with World4V2X on its own 0.8 m grid; the pair stays available by name."""
+    from world4v2x.config import load_config
+    from world4v2x.engine.demo import ALL_ROWS, GRID_EXPERIMENT_ROWS, MAIN_JOB_ROWS
+
+    assert set(MAIN_JOB_ROWS) | set(GRID_EXPERIMENT_ROWS) == set(ALL_ROWS)
+    assert not set(MAIN_JOB_ROWS) & set(GRID_EXPERIMENT_ROWS)
+    for name, (config, _) in MAIN_JOB_ROWS.items():
+        assert load_config(config).model.encoder.layer_strides[0] == 1, name  # 0.8 m cells
+    for name in GRID_EXPERIMENT_ROWS:
+        assert load_config(ALL_ROWS[name][0]).model.encoder.layer_strides[0] == 2, name  # 1.6 m
+
+
 def test_demo_epochs_only_with_train(tmp_path, capsys):
     from world4v2x.cli import main
 

@@ -504,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--urban", default="data/urban", help="urban test data for the occlusion animation (simulated there if missing)")
     s.add_argument("--no-urban", action="store_true", help="skip the urban occlusion animation")
     s.add_argument("--rows", nargs="+", default=None,
-                   help="report only these rows (default: every shipped row; with --train: the Table 2 rows)")
+                   help="report only these rows (default: every shipped row but the 1.6 m grid experiment's pair, world4v2x_coarse and framewise_coarse; with --train: the Table 2 rows)")
     s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
     s.set_defaults(fn=_cmd_demo)
     return p

@@ -59,6 +59,11 @@ COMPARISON_ROWS = {
     "confidence_v2x": ("demo_confidence_v2x", "Confidence-V2X, rebuilt from a one-line description"),
 }
 ALL_ROWS = {**DEMO_ROWS, **COMPARISON_ROWS}
+# What the main job evaluates unless ``--rows`` says otherwise: every row but the grid experiment's
+# 1.6 m pair, which no README table holds (`demo --rows world4v2x_coarse framewise_coarse ...` runs it;
+# framewise_coarse.pt stays shipped as the start of every fine-tuning).
+GRID_EXPERIMENT_ROWS = ("world4v2x_coarse", "framewise_coarse")
+MAIN_JOB_ROWS = {n: v for n, v in ALL_ROWS.items() if n not in GRID_EXPERIMENT_ROWS}
 # The World4V2X rows every other row is compared with: the first of these on the row's own BEV grid.
 WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
@@ -157,7 +162,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     out, data = Path(out), Path(data)
     refuse_existing(out, ["report.md", "results.json"], force, "the main job")
     out.mkdir(parents=True, exist_ok=True)
-    rows = rows or (DEMO_ROWS if train_models else ALL_ROWS)
+    rows = rows or (DEMO_ROWS if train_models else MAIN_JOB_ROWS)
     _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",), seed)
     timings = {"simulate_and_cache_s": time.time() - t0}
     ckpts, missing = {}, []
