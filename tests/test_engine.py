@@ -169,14 +169,14 @@ def test_demo_train_follows_the_shipped_recipe_stage_for_stage():
     """demo --train: Model 3 at 1.6 m, fine-tuned there, then every Table 2 row at 0.8 m from that
     fine-tuned Model 3 with the same length and rate (checkpoints/demo/README.md, steps 1-3)."""
     from world4v2x.config import load_config
-    from world4v2x.engine.demo import DEMO_ROWS, demo_recipe
+    from world4v2x.engine.demo import DEMO_ROWS, TABLE2_ROWS, demo_recipe
 
     steps = {st.name: st for st in demo_recipe()}  # the defaults are the shipped 12 / 8 epochs
     assert steps["framewise_pre"].overrides == ("train.epochs=12",)
     assert steps["framewise_pre"].config == "demo_framewise_coarse" and steps["framewise_pre"].init_from is None
     assert steps["framewise_coarse"].init_from == "framewise_pre"
-    rows = ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single")
-    for name in rows:
+    assert TABLE2_ROWS == ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single")
+    for name in TABLE2_ROWS:
         st = steps[name]
         assert st.init_from == "framewise_coarse" and st.config == DEMO_ROWS[name][0]
         assert st.overrides == steps["framewise_coarse"].overrides == ("train.epochs=8", "train.lr=0.0005")

@@ -64,6 +64,8 @@ ALL_ROWS = {**DEMO_ROWS, **COMPARISON_ROWS}
 # framewise_coarse.pt stays shipped as the start of every fine-tuning).
 GRID_EXPERIMENT_ROWS = ("world4v2x_coarse", "framewise_coarse")
 MAIN_JOB_ROWS = {n: v for n, v in ALL_ROWS.items() if n not in GRID_EXPERIMENT_ROWS}
+# The paper's Table 2 (Models 0-3 and the two references): what `demo --train` trains and reports.
+TABLE2_ROWS = ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single")
 # The World4V2X rows every other row is compared with: the first of these on the row's own BEV grid.
 WORLD4V2X_ROWS = ("world4v2x", "world4v2x_coarse")
 # Each experiment row against its own control (the same change made to Model 3): what TCE + CDR add
@@ -107,7 +109,7 @@ def demo_recipe(pre_epochs: int = 12, ft_epochs: int = 8, ft_lr: float = 5e-4) -
     ft = (f"train.epochs={ft_epochs}", f"train.lr={ft_lr}")
     steps = [TrainStep("framewise_pre", "demo_framewise_coarse", (f"train.epochs={pre_epochs}",)),
              TrainStep("framewise_coarse", "demo_framewise_coarse", ft, "framewise_pre")]
-    for name in ("world4v2x", "no_som", "no_tce", "framewise", "maxfuse", "single"):
+    for name in TABLE2_ROWS:
         steps.append(TrainStep(name, DEMO_ROWS[name][0], ft, "framewise_coarse"))
     return steps
 
@@ -162,7 +164,7 @@ def run_demo(out="runs/demo", data="data/demo", train_models=False, progress=Tru
     out, data = Path(out), Path(data)
     refuse_existing(out, ["report.md", "results.json"], force, "the main job")
     out.mkdir(parents=True, exist_ok=True)
-    rows = rows or (DEMO_ROWS if train_models else MAIN_JOB_ROWS)
+    rows = rows or ({n: DEMO_ROWS[n] for n in TABLE2_ROWS} if train_models else MAIN_JOB_ROWS)
     _ensure_data(data, preset, workers, progress, ("train", "validate", "test") if train_models else ("test",), seed)
     timings = {"simulate_and_cache_s": time.time() - t0}
     ckpts, missing = {}, []
