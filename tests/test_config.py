@@ -63,6 +63,23 @@ def test_every_demo_row_has_a_config_and_its_shipped_checkpoint_loads():
     assert sorted(p.stem for p in ship.glob("*.pt")) == sorted(n for n in ALL_ROWS if (ship / f"{n}.pt").is_file())
 
 
+def test_shipped_urban_checkpoints_load_with_their_configs():
+    """Each file of checkpoints/urban/ loads strictly, holds the model of its config (world4v2x:
+    `urban`, another row: `urban_<row>`) and was trained with the ground truth that remembers."""
+    from pathlib import Path
+
+    from world4v2x.config import config_to_dict
+    from world4v2x.engine.inference import load_trained
+
+    files = sorted((Path(__file__).resolve().parents[1] / "checkpoints" / "urban").glob("*.pt"))
+    assert files
+    for ck in files:
+        config = "urban" if ck.stem == "world4v2x" else f"urban_{ck.stem}"
+        _, cfg, _ = load_trained(ck, device="cpu")
+        assert config_to_dict(cfg)["model"] == config_to_dict(load_config(config))["model"], ck.name
+        assert cfg.data.gt == "recent" and cfg.data.recent_frames == load_config(config).data.recent_frames, ck.name
+
+
 def _write(p, data):
     p.write_text(yaml.safe_dump(data))
     return p
@@ -194,7 +211,8 @@ def test_stored_configs_of_the_shared_bag_layout_are_upgraded():
     assert new["fusion"] == {"type": "v2xvit", "depth": 2, "heads": 4, "dim_head": 8, "mlp_dim": 32, "dropout": 0.1,
                              "windows": [4, 8]}
     assert upgrade_stored({"model": {"fusion": "max", "fusion_args": {"depth": 1}}})["model"]["fusion"] == {"type": "max"}
-    for ck in sorted((Path(__file__).resolve().parents[1] / "checkpoints" / "demo").glob("*.pt")):
+    zoo = Path(__file__).resolve().parents[1] / "checkpoints"
+    for ck in sorted(zoo.glob("demo/*.pt")) + sorted(zoo.glob("urban/*.pt")):
         stored = torch.load(ck, map_location="cpu", weights_only=True)["config"]["model"]
         cfg = config_from_dict(upgrade_stored(torch.load(ck, map_location="cpu", weights_only=True)["config"]))
         if "fusion_args" in stored:  # stored in the shared-bag layout: every own key keeps its stored value
