@@ -29,7 +29,9 @@ def test_shipped_configs_load_and_derive_sizes():
 
 def test_each_urban_row_is_its_demo_row_on_the_urban_data_with_the_ground_truth_that_remembers():
     """The urban trainings compare the Table 1 models themselves: an urban config may differ from
-    its demo row only in its name and the data block of urban.yaml (root, gt, recent_frames)."""
+    its demo row only in its name and the data block of urban.yaml (root, gt, recent_frames); a row
+    trained on a frozen file (the current heatmap) starts from the urban file, and its evidence gate
+    keeps the urban window."""
     from pathlib import Path
 
     names = sorted(p.stem for p in Path(CONFIG_DIR).glob("urban*.yaml"))
@@ -38,6 +40,12 @@ def test_each_urban_row_is_its_demo_row_on_the_urban_data_with_the_ground_truth_
         u = config_to_dict(load_config(name))
         d = config_to_dict(load_config("demo" + name[len("urban"):]))
         assert (u["data"]["root"], u["data"]["gt"], u["data"]["recent_frames"]) == ("data/urban", "recent", 20), name
+        if d["train"]["init_from"]:
+            assert d["train"]["init_from"] == "checkpoints/demo/world4v2x.pt", name
+            assert u["train"]["init_from"] == "checkpoints/urban/world4v2x.pt", name
+            assert (d["post"]["evidence_frames"], u["post"]["evidence_frames"]) == (10, 20), name
+            for c in (u, d):
+                c["train"].pop("init_from"), c["post"].pop("evidence_frames")
         for c in (u, d):
             c.pop("name")
             for k in ("root", "gt", "recent_frames"):

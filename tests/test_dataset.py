@@ -287,7 +287,8 @@ def test_primed_source_hashes_reach_a_forked_loader_worker(tiny_data, monkeypatc
         primed = base.prime_for_workers(1)
         loader = torch.utils.data.DataLoader(StreamDataset(base, cfg, cfg.wild, max_frames=3), batch_size=None,
                                              num_workers=1, collate_fn=lambda x: x, worker_init_fn=forbid_hashing)
-        return primed, [f.frame for f in loader]
+        with loader_iter(loader) as it:  # the worker stops as the block ends, also when it raises
+            return primed, [f.frame for f in it]
 
     monkeypatch.setattr(D, "_FINGERPRINTS", {})
     primed, frames = stream_in_a_worker()

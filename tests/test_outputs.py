@@ -263,3 +263,33 @@ def test_framewise_confirm_drops_unconfirmed_current_boxes_and_keeps_memory_only
                                 radius=2.0, min_score=0.65)
     np.testing.assert_allclose(frames[0]["pred_boxes"], [memory])
     assert counts == {"boxes": 3, "current": 2, "current_kept": 0, "memory_only": 1}
+
+
+def test_ghosts_where_labels_each_ghost_by_the_ground_under_it(urban):
+    """scripts/ghosts_where.py: a detection inside a regenerated building is a building ghost, one on an
+    empty stretch of road a road ghost, one on a vehicle no ghost at all; a frame without a world
+    state is refused by name."""
+    import importlib.util
+    from pathlib import Path
+
+    from world4v2x.sim.simulate import town_of
+    from world4v2x.sim.town import ground_class
+
+    spec = importlib.util.spec_from_file_location("ghosts_where", Path(__file__).parents[1] / "scripts" / "ghosts_where.py")
+    gw = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gw)
+    scn = sorted(p for p in (urban / "test").iterdir() if p.is_dir())[0]
+    town, layout = town_of(scn)
+    car = np.array([[5.0, town.main_y(5.0), 0.0, 4.0, 1.8, 1.5, 0.0]])
+    xs = np.arange(-80.0, 80.0, 0.5)
+    road = [x for x in xs if ground_class(town, layout, [[x, town.main_y(x)]])[0] == "road" and abs(x - 5.0) > 8][0]
+    b = town.buildings[0]
+    boxes = np.array([[b[0], b[1], 0, 4, 1.8, 1.5, 0], [road, town.main_y(road), 0, 4, 1.8, 1.5, 0], car[0]])
+    frame = {"scenario": scn.name, "frame": 0, "pred_boxes": boxes, "pred_scores": np.array([0.5, 0.4, 0.9]),
+             "world_boxes": car, "ego_pose": np.eye(4)}
+    res = gw.label_frames([frame], urban, "test", 0.2)
+    assert {k: (v["ghosts"], v["other"]) for k, v in res.items()} == {
+        "road": (1, 1), "kerb": (0, 0), "building": (1, 0), "off-street": (0, 0)}
+    np.testing.assert_allclose(res["building"]["frames"][0]["pred_boxes"], boxes[:1])
+    with pytest.raises(ValueError, match="no world state"):
+        gw.label_frames([{**frame, "world_boxes": None}], urban, "test", 0.2)

@@ -125,3 +125,55 @@ def test_presets_and_bad_arguments(tmp_path):
         simulate_dataset(tmp_path, "huge")
     with pytest.raises(ValueError, match="--frames"):
         simulate_dataset(tmp_path, "tiny", frames=0)
+
+
+def test_town_of_regenerates_the_buildings_and_the_ground_of_each_scenario(urban, tmp_path):
+    """The regenerated town is the one the LiDAR saw: every return above any vehicle's or pole's height
+    lies on a regenerated building's footprint; every vehicle of the world state stands on a road or at
+    the kerb, never inside a building or off-street; a scenario out of its split folder, or written
+    with another seed, is refused by name."""
+    import json
+    import shutil
+
+    import yaml
+
+    from world4v2x.eval.ghosts import footprint_distance
+    from world4v2x.geometry import pose_to_matrix, transform_points
+    from world4v2x.io import read_pcd
+    from world4v2x.sim.simulate import town_of
+    from world4v2x.sim.town import ground_class
+
+    scns = sorted(p for p in (urban / "test").iterdir() if p.is_dir())
+    walls = labels = 0
+    for scn in scns:
+        town, layout = town_of(scn)
+        assert len(town.buildings)
+        agent = next(p for p in scn.iterdir() if p.is_dir() and not p.name.startswith("-"))
+        stem = sorted(p.stem for p in agent.glob("*.pcd"))[0]
+        meta = yaml.safe_load((agent / f"{stem}.yaml").read_text())
+        pts = transform_points(read_pcd(agent / f"{stem}.pcd")[:, :3].astype(np.float64), pose_to_matrix(meta["lidar_pose"]))
+        world = json.loads((scn / "world_state.json").read_text())["frames"][stem]
+        xy = np.array([[e["location"][0] + e["center"][0], e["location"][1] + e["center"][1]] for e in world.values()])
+        veh = np.array([[*p, 0, 2 * e["extent"][0], 2 * e["extent"][1], 0, np.radians(e["angle"][1])] for p, e in zip(xy, world.values())])
+        # a return above the ground and off every vehicle hit a building (or a roadside pole)
+        wall = pts[(pts[:, 2] > 0.5) & (footprint_distance(pts[:, :2], veh).min(axis=1) > 0.5)]
+        far = footprint_distance(wall[:, :2], town.buildings).min(axis=1)
+        walls += len(wall)
+        assert np.mean(far < 0.5) > 0.99, np.sort(far)[-5:]  # the rest: returns on the roadside poles
+        lab = ground_class(town, layout, xy)
+        labels += len(lab)
+        assert set(lab) <= {"road", "kerb"}, dict(zip(world, lab))
+    assert walls > 1000 and labels > 50
+    stray = tmp_path / "elsewhere" / scns[0].name
+    shutil.copytree(scns[0], stray)
+    with pytest.raises(ValueError, match="expected a split folder"):
+        town_of(stray)
+    other = tmp_path / "test" / scns[0].name
+    shutil.copytree(scns[0], other)
+    proto = yaml.safe_load((other / "data_protocol.yaml").read_text())
+    proto["world"]["seed"] += 1
+    (other / "data_protocol.yaml").write_text(yaml.safe_dump(proto))
+    with pytest.raises(ValueError, match="cross_roads_x"):
+        town_of(other)
+    with pytest.raises(FileNotFoundError, match="data_protocol.yaml"):
+        town_of(tmp_path)

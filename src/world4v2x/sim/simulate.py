@@ -19,7 +19,7 @@ import yaml
 
 from ..io import write_pcd
 from .lidar import LidarSpec, cast
-from .town import DT, URBAN_VEHICLE_TYPES, VEHICLE_TYPES, Layout, Traffic, make_patches, make_town, spawn_traffic, step_traffic
+from .town import DT, URBAN_VEHICLE_TYPES, VEHICLE_TYPES, Layout, Town, Traffic, make_patches, make_town, spawn_traffic, step_traffic
 
 log = logging.getLogger(__name__)
 
@@ -160,9 +160,43 @@ def _to_sensor(boxes: np.ndarray, sx, sy, syaw) -> np.ndarray:
     return out
 
 
+SPLIT_STREAM = {"train": 0, "validate": 1, "test": 2}  # each scenario's random stream: [seed, split, index]
+
+
+def town_of(scn_dir) -> tuple[Town, Layout]:
+    """The town a simulated scenario was drawn in (roads and buildings, world frame) and its layout,
+    regenerated from ``<scn_dir>/data_protocol.yaml`` (seed, preset, index; the split is the parent
+    folder's name): the simulator draws the town first from the scenario's own random stream, so
+    nothing of it needs storing beside the OPV2V files."""
+    path = Path(scn_dir) / "data_protocol.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found (a scenario written by `world4v2x simulate` has one)")
+    with open(path) as fh:
+        proto = yaml.safe_load(fh) or {}
+    world, sim = proto.get("world") or {}, proto.get("simulator") or {}
+    if sim.get("name") != "world4v2x-sim" or sim.get("preset") not in PRESETS:
+        raise ValueError(f"{path}: simulator.name/preset: expected world4v2x-sim and one of {', '.join(PRESETS)}, "
+                         f"got {sim.get('name')!r}/{sim.get('preset')!r}")
+    split = path.parent.parent.name
+    if split not in SPLIT_STREAM:
+        raise ValueError(f"{path}: the scenario's folder lies in '{split}', expected a split folder "
+                         f"({', '.join(SPLIT_STREAM)}): the split is part of its random stream")
+    for key in ("seed", "scenario_index", "cross_roads_x"):
+        if key not in world:
+            raise ValueError(f"{path}: world.{key}: missing")
+    preset = PRESETS[sim["preset"]]
+    rng = np.random.default_rng([int(world["seed"]), SPLIT_STREAM[split], int(world["scenario_index"])])
+    town = make_town(rng, preset.half_length, preset.layout)
+    if not np.allclose(town.cross_x, world["cross_roads_x"]) or town.kind != world.get("town"):
+        raise ValueError(f"{path}: world.town/cross_roads_x: the regenerated town ({town.kind}, {town.cross_x}) differs "
+                         f"from the recorded one ({world.get('town')}, {world['cross_roads_x']}): written by another "
+                         "version of the simulator")
+    return town, preset.layout
+
+
 def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed: int, frames: int) -> dict:
     """Simulates and writes one scenario; returns counts for the summary."""
-    rng = np.random.default_rng([seed, {"train": 0, "validate": 1, "test": 2}[split], k])
+    rng = np.random.default_rng([seed, SPLIT_STREAM[split], k])
     town = make_town(rng, preset.half_length, preset.layout)
     tr = spawn_traffic(rng, town, int(rng.integers(*np.add(preset.moving, (0, 1)))),
                        int(rng.integers(*np.add(preset.parked, (0, 1)))), lanes=preset.layout.lanes,

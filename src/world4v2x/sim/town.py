@@ -101,6 +101,37 @@ class Town:
         return self.curve_amp * np.sin(2 * np.pi * np.asarray(x) / self.curve_period)
 
 
+GROUND_CLASSES = ("road", "kerb", "building", "off-street")
+
+
+def ground_class(town: Town, layout: Layout, xy: np.ndarray) -> np.ndarray:
+    """(N,) labels (``GROUND_CLASSES``) of world BEV points (N, 2): inside a building's footprint;
+    on a road (the main road, or a crossing road within its drawn length); at the kerb (between a
+    road's edge and the building line: the parking strip and the pavement); off-street (the gaps
+    between blocks and the ground behind them, where no vehicle of the simulator ever drives or
+    parks)."""
+    p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    road_half = layout.lanes * LANE_W
+    building_line = road_half + layout.setback
+    dy = np.abs(p[:, 1] - town.main_y(p[:, 0]))
+    if town.cross_x:
+        dx = np.min(np.abs(p[:, :1] - np.asarray(town.cross_x, dtype=np.float64)[None]), axis=1)
+        dx = np.where(np.abs(p[:, 1]) <= town.half_length * 0.6, dx, np.inf)
+    else:
+        dx = np.full(len(p), np.inf)
+    out = np.full(len(p), "off-street", dtype=object)
+    out[np.minimum(dy, dx) < building_line] = "kerb"
+    out[np.minimum(dy, dx) < road_half] = "road"
+    b = town.buildings
+    if len(b) and len(p):
+        d = p[:, None, :] - b[None, :, :2]
+        c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+        inside = ((np.abs(d[..., 0] * c + d[..., 1] * s) <= b[:, 3] / 2)
+                  & (np.abs(-d[..., 0] * s + d[..., 1] * c) <= b[:, 4] / 2)).any(axis=1)
+        out[inside] = "building"
+    return out
+
+
 def make_town(rng: np.random.Generator, half_length: float, layout: Layout = Layout()) -> Town:
     """Draws a town: ``straight``, ``curve``, ``intersection`` or ``grid`` (two crossings)."""
     lanes = layout.lanes
