@@ -5,7 +5,10 @@
 - ``bandwidth.png`` and ``sweep_{delay,loss,noise}.png``: redrawn from the main job's
   ``results.json`` (``bash scripts/demo.sh`` writes it to runs/demo) where it exists; ``--bandwidth
   DIR`` adds the curves of a ``world4v2x bandwidth`` run (its ``bandwidth.json``) to the job's; a row
-  both hold must have the same curve in both (the computation is deterministic), else it is refused.
+  both hold must have the same curve in both (the computation is deterministic), else it is refused;
+- ``urban_occlusion.gif``: the main job's animation of the urban vehicle hidden longest, made small
+  enough for the page (cropped to what is drawn, every second frame at its real pace, 1200 px wide,
+  one 128-colour palette for all frames, no dithering).
 
     .venv/bin/python scripts/make_figures.py [--job runs/demo] [--bandwidth DIR ...] [--data data/demo] [--frame 20]
 """
@@ -67,6 +70,32 @@ def job_figures(job: Path, out: Path, extra_bandwidth=()) -> list[str]:
     return made
 
 
+def compact_gif(src: Path, dst: Path, width: int = 1200, every: int = 2, colors: int = 128) -> int:
+    """``src`` (an animation ``world4v2x animate`` wrote) -> ``dst``: cropped to the union of what its
+    frames draw, every ``every``-th frame (each shown ``every`` times as long), ``width`` pixels wide,
+    one palette from the first frame for all, no dithering (the legend's colours stay as drawn).
+    Returns the frames written."""
+    from PIL import Image, ImageChops, ImageSequence
+
+    with Image.open(src) as im:
+        duration = im.info.get("duration", 100)
+        frames = [f.convert("RGB") for f in ImageSequence.Iterator(im)][::every]
+    box = None
+    for f in frames:
+        b = ImageChops.difference(f, Image.new("RGB", f.size, (255, 255, 255))).getbbox()
+        if b:
+            box = b if box is None else (min(box[0], b[0]), min(box[1], b[1]), max(box[2], b[2]), max(box[3], b[3]))
+    if box is None:
+        raise SystemExit(f"{src}: every frame is blank")
+    box = (max(0, box[0] - 6), max(0, box[1] - 6), min(frames[0].width, box[2] + 6), min(frames[0].height, box[3] + 6))
+    small = [f.crop(box) for f in frames]
+    small = [f.resize((width, round(f.height * width / f.width)), Image.LANCZOS) for f in small]
+    palette = small[0].quantize(colors=colors, method=Image.Quantize.MEDIANCUT)
+    out = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in small]
+    out[0].save(dst, save_all=True, append_images=out[1:], duration=duration * every, loop=0, optimize=True)
+    return len(out)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--job", default=str(REPO / "runs" / "demo"), help="the main job's output folder")
@@ -85,6 +114,9 @@ def main() -> int:
     if (job / "results.json").is_file():
         for name in job_figures(job, out, a.bandwidth):
             print(f"wrote {out / name}")
+        if (job / "urban_occlusion.gif").is_file():
+            n = compact_gif(job / "urban_occlusion.gif", out / "urban_occlusion.gif")
+            print(f"wrote {out / 'urban_occlusion.gif'} ({n} frames)")
     else:
         print(f"{job}/results.json not found: run `bash scripts/demo.sh` for the bandwidth and sweep figures", file=sys.stderr)
     return 0

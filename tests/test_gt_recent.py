@@ -186,3 +186,5 @@ def test_the_longest_disappearance_is_found_and_animated_with_the_maps(urban, tm
     ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)
     occ = animate_disappearance(ck, urban, tmp_path / "occ.gif", max_frames=3, progress=False)
     assert occ["scenario"] == where["scenario"] and Path(occ["file"]).stat().st_size > 5000
+    # drawn from 10 frames before the vehicle disappears, capped at 3 frames here
+    assert occ["drawn"] == [max(0, first - 10), max(0, first - 10) + 3]

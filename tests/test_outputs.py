@@ -151,6 +151,33 @@ def test_animate_a_scenario_from_the_model_and_from_saved_predictions(evaluated,
     assert "no scenario 'nope'" in capsys.readouterr().err
 
 
+def test_animate_from_a_frame_streams_the_frames_before_it(evaluated, tiny_data, tmp_path, capsys):
+    """--from-frame draws a window of the scenario, and the model still streams it from the start: the
+    window's first image is the full animation's image of that frame (memory and gate carried)."""
+    from PIL import Image, ImageChops
+
+    ck, ev = evaluated
+    full, part = tmp_path / "full.gif", tmp_path / "part.gif"
+    common = ["--data", str(tiny_data), "--maps", "data.gt=all"]
+    assert main(["-q", "animate", str(ck), "--out", str(full), "--max-frames", "3", *common]) == 0
+    assert main(["-q", "animate", str(ck), "--out", str(part), "--max-frames", "3", "--from-frame", "2", *common]) == 0
+    with Image.open(full) as a, Image.open(part) as b:
+        assert a.n_frames == 3 and b.n_frames == 1
+        a.seek(2)
+        assert ImageChops.difference(a.convert("RGB"), b.convert("RGB")).getbbox() is None
+        a.seek(1)
+        assert ImageChops.difference(a.convert("RGB"), b.convert("RGB")).getbbox() is not None
+    pred = tmp_path / "pred.gif"
+    assert main(["-q", "animate", str(ev), "--data", str(tiny_data), "--out", str(pred), "--setting", "sync",
+                 "--max-frames", "3", "--from-frame", "1"]) == 0
+    with Image.open(pred) as im:
+        assert im.n_frames == 2
+    capsys.readouterr()
+    assert main(["-q", "animate", str(ck), "--data", str(tiny_data), "--out", str(part), "--max-frames", "2",
+                 "--from-frame", "2"]) == 2
+    assert "--from-frame 2: expected 0 <= it < --max-frames (2)" in capsys.readouterr().err
+
+
 def test_predictions_saved_without_the_world_state_read_it_from_their_dataset(evaluated, tmp_path):
     """Predictions written before the ghost rate existed: the world state comes from the dataset
     their context names while it is there, and there is no ghost rate once it is gone."""
@@ -293,3 +320,30 @@ def test_ghosts_where_labels_each_ghost_by_the_ground_under_it(urban):
     np.testing.assert_allclose(res["building"]["frames"][0]["pred_boxes"], boxes[:1])
     with pytest.raises(ValueError, match="no world state"):
         gw.label_frames([{**frame, "world_boxes": None}], urban, "test", 0.2)
+
+
+def test_make_figures_compacts_the_occlusion_animation(tmp_path):
+    """scripts/make_figures.py's compact_gif: cropped to what the frames draw, every second frame shown
+    twice as long, the width asked for, the drawn colours kept (one palette, no dithering)."""
+    import importlib.util
+    from pathlib import Path
+
+    from PIL import Image
+
+    spec = importlib.util.spec_from_file_location("make_figures", Path(__file__).parents[1] / "scripts" / "make_figures.py")
+    mf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mf)
+    frames = []
+    for k in range(4):
+        im = Image.new("RGB", (400, 200), (255, 255, 255))
+        im.paste((0, 160, 0), (100 + 10 * k, 50, 140 + 10 * k, 90))
+        im.paste((200, 0, 0), (250, 120, 300, 150))
+        frames.append(im)
+    frames[0].save(tmp_path / "a.gif", save_all=True, append_images=frames[1:], duration=100, loop=0)
+    assert mf.compact_gif(tmp_path / "a.gif", tmp_path / "b.gif", width=100) == 2
+    with Image.open(tmp_path / "b.gif") as im:
+        assert im.n_frames == 2 and im.info["duration"] == 200 and im.width == 100
+        assert 40 <= im.height <= 60  # the drawn box (about 200 x 100 px with the margin), not the 400 x 200 canvas
+        colours = np.array([c for _, c in im.convert("RGB").getcolors(10000)])
+    for c in ((0, 160, 0), (200, 0, 0), (255, 255, 255)):
+        assert np.abs(colours - c).max(axis=1).min() <= 12, c

@@ -286,7 +286,7 @@ def _cmd_animate(a) -> int:
     from .engine.animate import animate
 
     path = animate(a.source, a.data, a.out, a.split, a.scenario, a.setting, maps=a.maps, max_frames=a.max_frames,
-                   overrides=a.overrides, progress=not a.quiet)
+                   overrides=a.overrides, progress=not a.quiet, first_frame=a.from_frame)
     print(f"wrote {path}")
     return 0
 
@@ -484,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="FILE.gif, or FILE.mp4 where ffmpeg is on the PATH")
     s.add_argument("--maps", action="store_true", help="also draw the observability M^ and the belief |h| beside the BEV")
     s.add_argument("--max-frames", type=NONNEG, default=0, help="only the first N frames of the scenario (0: all)")
+    s.add_argument("--from-frame", type=NONNEG, default=0,
+                   help="draw from this frame on (the model still streams the scenario from its start)")
     s.add_argument("overrides", nargs="*", help="key=value overrides of the stored config (as for eval)")
     s.set_defaults(fn=_cmd_animate)
 

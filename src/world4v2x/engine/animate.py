@@ -37,10 +37,12 @@ def _points_and_agents(sample, max_points: int = 40000):
     return pts, agents
 
 
-def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 0, maps: bool = False):
+def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 0, maps: bool = False,
+                    first_frame: int = 0):
     """Streams one scenario as evaluation does (memory reset at its start, carried frame to frame)
-    and yields per frame (the frame to draw: points, agents, GT, detections, title; the maps M^
-    and |h| with ``maps``, else None)."""
+    and yields per frame from ``first_frame`` on (the frame to draw: points, agents, GT,
+    detections, title; the maps M^ and |h| with ``maps``, else None); the frames before it are
+    streamed (the memory and the evidence gate see them) but not drawn."""
     stream = StreamDataset(base, cfg, wild, scenario=scn.name)
     n = len(stream) if not max_frames else min(max_frames, len(stream))
     dev = next(model.parameters()).device
@@ -53,6 +55,8 @@ def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 
             batch = collate([fin]).to(dev)
             out = model.step(batch)
             (boxes, scores), = boxes_from_output(out, model, cfg, gate, batch)
+            if i < first_frame:
+                continue
             _, t, ego = stream.items[i]
             pts, agents = _points_and_agents(base.sample(scn, t, ego, wild))
             fmaps = None
@@ -66,46 +70,57 @@ def stream_scenario(model, cfg, base: CoopDataset, scn, wild, max_frames: int = 
 
 
 def animate(source, data, out, split: str = "test", scenario: str | None = None, setting: str = "async",
-            maps: bool = False, max_frames: int = 0, overrides=None, progress: bool = True) -> Path:
+            maps: bool = False, max_frames: int = 0, overrides=None, progress: bool = True, first_frame: int = 0) -> Path:
     """``source``: a checkpoint / run folder, or an evaluation folder with saved predictions
-    (``predictions/<setting>/index.json``). Writes ``out`` (.gif, or .mp4 with ffmpeg)."""
+    (``predictions/<setting>/index.json``). Writes ``out`` (.gif, or .mp4 with ffmpeg): the frames
+    ``first_frame`` to ``max_frames`` - 1 of the scenario (0: to its end)."""
     check_output(out)
+    if first_frame < 0 or (max_frames and first_frame >= max_frames):
+        raise ValueError(f"--from-frame {first_frame}: expected 0 <= it < --max-frames ({max_frames}) where that is set")
     pred_index = Path(source) / "predictions" / setting / "index.json"
     if Path(source).is_dir() and pred_index.is_file():
         if maps:
             raise ValueError(f"{source}: --maps needs the model (a checkpoint); saved predictions hold no maps")
-        return _from_predictions(pred_index, data, out, split, scenario, max_frames)
+        return _from_predictions(pred_index, data, out, split, scenario, max_frames, first_frame)
     model, cfg, _ = load_trained(source, overrides, data)
     wild = wild_for(cfg, setting)
     base = CoopDataset(cfg.data, wild, split)
     scn = base.find_scenario(scenario)
     classes = GT_CLASSES if cfg.data.gt != "visible" else None
     images = [draw_frame(frame, cfg.data.eval_range, classes, maps=fmaps, map_extent=cfg.data.lidar_range)
-              for frame, fmaps in stream_scenario(model, cfg, base, scn, wild, max_frames, maps)]
+              for frame, fmaps in stream_scenario(model, cfg, base, scn, wild, max_frames, maps, first_frame)]
+    if not images:
+        raise DatasetError(f"{scn.path}: --from-frame {first_frame}: the scenario has {len(scn)} frames")
     path = write_animation(images, out)
     log.info("wrote %s (%d frames of %s)", path, len(images), scn.name)
     return path
 
 
 def animate_disappearance(source, data, out, split: str = "test", setting: str = "async", max_frames: int = 0,
-                          progress: bool = True) -> dict | None:
+                          progress: bool = True, margin: int = 10) -> dict | None:
     """The paper's Fig. 6, moving: the scenario of ``data`` where a vehicle stays hidden behind an
-    occluder for longest (``data.stats.longest_disappearance``), streamed by the model with the
-    maps (M^, |h|) beside the frame and the ground truth that remembers (``data.gt: recent``, GT
-    coloured by visibility class). Returns where (scenario, vehicle, frames) plus ``file``, or None
-    where the data has no world state."""
+    occluder for longest (``data.stats.longest_disappearance``), streamed by the model from the
+    scenario's start and drawn from ``margin`` frames before the vehicle disappears to ``margin``
+    after it is seen again (at most ``max_frames`` frames where that is set), with the maps (M^,
+    |h|) beside the frame and the ground truth that remembers (``data.gt: recent``, GT coloured by
+    visibility class). Returns where (scenario, vehicle, frames, the frames drawn) plus ``file``,
+    or None where the data has no world state."""
     from ..data.stats import longest_disappearance
 
     cfg = trained_config(load_checkpoint(source), ["data.gt=recent"], str(data))
     where = longest_disappearance(cfg, split)
     if where is None:
         return None
-    path = animate(source, data, out, split, where["scenario"], setting, maps=True, max_frames=max_frames,
-                   overrides=["data.gt=recent"], progress=progress)
-    return {**where, "file": str(path), "checkpoint": str(source), "setting": setting}
+    first = max(0, where["first_frame"] - margin)
+    end = where["first_frame"] + where["frames"] + margin
+    if max_frames:
+        end = min(end, first + max_frames)
+    path = animate(source, data, out, split, where["scenario"], setting, maps=True, max_frames=end,
+                   overrides=["data.gt=recent"], progress=progress, first_frame=first)
+    return {**where, "drawn": [first, end], "file": str(path), "checkpoint": str(source), "setting": setting}
 
 
-def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Path:
+def _from_predictions(index: Path, data, out, split, scenario, max_frames, first_frame: int = 0) -> Path:
     import dataclasses
 
     from ..config import config_from_dict, upgrade_stored
@@ -120,7 +135,9 @@ def _from_predictions(index: Path, data, out, split, scenario, max_frames) -> Pa
     frames = [f for f in pred["frames"] if f["scenario"] == scn.name]
     if not frames:
         raise DatasetError(f"{index}: no predictions of scenario {scn.name}")
-    frames = frames[:max_frames] if max_frames else frames
+    frames = [f for f in (frames[:max_frames] if max_frames else frames) if f["frame"] >= first_frame]
+    if not frames:
+        raise DatasetError(f"{index}: no predictions of scenario {scn.name} from frame {first_frame} on")
     images = []
     for f in frames:
         pts, agents = _points_and_agents(base.sample(scn, f["frame"], f["ego_id"], wild))
