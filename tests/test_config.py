@@ -84,8 +84,9 @@ def test_shipped_urban_checkpoints_load_with_their_configs():
     for ck in files:
         config = "urban" if ck.stem == "world4v2x" else f"urban_{ck.stem}"
         _, cfg, _ = load_trained(ck, device="cpu")
-        assert config_to_dict(cfg)["model"] == config_to_dict(load_config(config))["model"], ck.name
-        assert cfg.data.gt == "recent" and cfg.data.recent_frames == load_config(config).data.recent_frames, ck.name
+        want = load_config(config)
+        assert config_to_dict(cfg)["model"] == config_to_dict(want)["model"], ck.name
+        assert cfg.data.gt == "recent" and cfg.data.recent_frames == want.data.recent_frames, ck.name
 
 
 def _write(p, data):

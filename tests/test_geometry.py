@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from shapely.geometry import Polygon
+from shapely.geometry import Point, Polygon
 
 from world4v2x.geometry import (
     bev_iou, boxes_to_bev_corners, boxes_to_corners, corners_to_boxes, invert_rigid, pairwise_transforms,
@@ -129,3 +129,25 @@ def test_warp_of_a_list_of_maps_equals_the_warp_of_their_stack():
     (wx, wm), ok2 = warp_with_validity([x, m], t, rng)
     assert torch.equal(wx, stacked[:, :5]) and torch.equal(wm, stacked[:, 5:]) and torch.equal(ok, ok2)
     assert not bool(ok[2].all()) and bool(ok[0].all())  # a 4 m shift leaves uncovered cells
+
+
+def test_points_in_boxes_and_footprint_distance_agree_with_shapely():
+    """One rotated-footprint test for every caller: the counts of points_in_boxes and the zero set
+    of footprint_distance are shapely's containment of the box's BEV polygon (plus the height)."""
+    from world4v2x.geometry import footprint_distance, points_in_boxes
+
+    rng = np.random.default_rng(3)
+    boxes = np.array([[5.0, -2.0, 1.0, 4.4, 1.9, 1.6, 0.6], [-8.0, 3.0, 0.8, 12.0, 2.55, 3.2, -1.2]])
+    pts = np.column_stack([rng.uniform(-16, 12, 4000), rng.uniform(-10, 10, 4000), rng.uniform(-1, 4, 4000)])
+    polys = [Polygon(c) for c in boxes_to_bev_corners(boxes)]
+    dist = footprint_distance(pts, boxes)
+    counts = points_in_boxes(pts, boxes)
+    for j, poly in enumerate(polys):
+        inside_xy = np.array([poly.distance(Point(p)) < 1e-9 for p in pts[:, :2]])
+        assert np.array_equal(dist[:, j] == 0, inside_xy)
+        # outside points: the distance is shapely's distance to the polygon
+        out = ~inside_xy
+        ref = np.array([poly.distance(Point(p)) for p in pts[out, :2]])
+        np.testing.assert_allclose(dist[out, j], ref, atol=1e-9)
+        in_h = np.abs(pts[:, 2] - boxes[j, 2]) <= boxes[j, 5] / 2
+        assert counts[j] == int((inside_xy & in_h).sum()) > 0

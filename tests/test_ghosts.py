@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from world4v2x.eval.bootstrap import ghost_bootstrap
-from world4v2x.eval.ghosts import footprint_distance, frame_ghosts, ghost_rate
+from world4v2x.eval.ghosts import frame_ghosts, ghost_rate
+from world4v2x.geometry import footprint_distance
 
 
 def box(x, y, yaw=0.0, length=4.0, width=2.0):

@@ -137,7 +137,7 @@ def test_town_of_regenerates_the_buildings_and_the_ground_of_each_scenario(urban
 
     import yaml
 
-    from world4v2x.eval.ghosts import footprint_distance
+    from world4v2x.geometry import footprint_distance
     from world4v2x.geometry import pose_to_matrix, transform_points
     from world4v2x.io import read_pcd
     from world4v2x.sim.simulate import town_of

@@ -22,23 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import footprint_distance
+
 GHOST_DISTANCE_M = 2.0
 LINK_M = 2.0
 INDEX_BIN = 10  # frames (1 s at 10 Hz) per bin of ``per_frame_by_index``
-
-
-def footprint_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(N, 2) BEV points, (M, 7) boxes -> (N, M) distance from each point to each box's rotated
-    footprint (0 inside)."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    d = p[:, None, :] - b[None, :, :2]
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    lx = d[..., 0] * c + d[..., 1] * s  # in the box's own frame
-    ly = -d[..., 0] * s + d[..., 1] * c
-    ex = np.maximum(np.abs(lx) - b[:, 3] / 2, 0.0)
-    ey = np.maximum(np.abs(ly) - b[:, 4] / 2, 0.0)
-    return np.hypot(ex, ey)
 
 
 def frame_ghosts(pred_boxes, pred_scores, world_boxes, score_threshold: float, distance: float = GHOST_DISTANCE_M) -> np.ndarray:

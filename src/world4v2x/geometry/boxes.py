@@ -116,6 +116,24 @@ def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.cat([centre, boxes[:, 3:6], yaw[:, None]], dim=1)
 
 
+def in_box_frame(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2+) points and (M, 7) boxes -> the points' BEV coordinates (lx, ly), each (N, M), in
+    every box's own frame (origin at its centre, x along its heading)."""
+    p = np.asarray(points, dtype=np.float64).reshape(len(points), -1)[:, :2]
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    d = p[:, None, :] - b[None, :, :2]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    return d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+
+
+def footprint_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N, 2+) BEV points, (M, 7) boxes -> (N, M) distance from each point to each box's rotated
+    footprint (0 inside or on its edge)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    lx, ly = in_box_frame(points, b)
+    return np.hypot(np.maximum(np.abs(lx) - b[:, 3] / 2, 0.0), np.maximum(np.abs(ly) - b[:, 4] / 2, 0.0))
+
+
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(N, 3+) points and (M, 7) boxes ``x y z dx dy dz yaw`` in one frame -> (M,) how many
     points lie inside each box (its footprint rotated by yaw, and its height)."""
@@ -123,11 +141,6 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     pts = np.asarray(points, np.float64)
     if not len(boxes) or not len(pts):
         return np.zeros(len(boxes), np.int64)
-    d = pts[None, :, :3] - boxes[:, None, :3]  # (M, N, 3)
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    lx = c * d[..., 0] + s * d[..., 1]
-    ly = -s * d[..., 0] + c * d[..., 1]
-    inside = ((np.abs(lx) <= boxes[:, None, 3] / 2) & (np.abs(ly) <= boxes[:, None, 4] / 2)
-              & (np.abs(d[..., 2]) <= boxes[:, None, 5] / 2))
-    return inside.sum(axis=1)
+    in_height = np.abs(pts[:, None, 2] - boxes[None, :, 2]) <= boxes[:, 5] / 2
+    return ((footprint_distance(pts, boxes) == 0) & in_height).sum(axis=0)
 

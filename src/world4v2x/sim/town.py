@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry import footprint_distance
+
 LANE_W = 3.5
 DT = 0.1
 
@@ -124,10 +126,7 @@ def ground_class(town: Town, layout: Layout, xy: np.ndarray) -> np.ndarray:
     out[np.minimum(dy, dx) < road_half] = "road"
     b = town.buildings
     if len(b) and len(p):
-        d = p[:, None, :] - b[None, :, :2]
-        c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-        inside = ((np.abs(d[..., 0] * c + d[..., 1] * s) <= b[:, 3] / 2)
-                  & (np.abs(-d[..., 0] * s + d[..., 1] * c) <= b[:, 4] / 2)).any(axis=1)
+        inside = (footprint_distance(p, b[:, :7]) == 0).any(axis=1)
         out[inside] = "building"
     return out
 
