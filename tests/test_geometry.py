@@ -151,3 +151,5 @@ def test_points_in_boxes_and_footprint_distance_agree_with_shapely():
         np.testing.assert_allclose(dist[out, j], ref, atol=1e-9)
         in_h = np.abs(pts[:, 2] - boxes[j, 2]) <= boxes[j, 5] / 2
         assert counts[j] == int((inside_xy & in_h).sum()) > 0
+    assert footprint_distance(np.zeros((0, 2)), boxes).shape == (0, 2)
+    assert footprint_distance(np.zeros((0, 3)), boxes).shape == (0, 2)

@@ -119,7 +119,7 @@ def transform_boxes_torch(boxes: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 def in_box_frame(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2+) points and (M, 7) boxes -> the points' BEV coordinates (lx, ly), each (N, M), in
     every box's own frame (origin at its centre, x along its heading)."""
-    p = np.asarray(points, dtype=np.float64).reshape(len(points), -1)[:, :2]
+    p = np.atleast_2d(np.asarray(points, dtype=np.float64))[..., :2].reshape(-1, 2)
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     d = p[:, None, :] - b[None, :, :2]
     c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
