@@ -74,6 +74,69 @@ def test_recent_gt_is_all_but_the_unseen_which_become_dont_care(urban):
     assert (classes == GT_CLASSES.index("occluded_recent")).any() and (classes == unseen).any()
 
 
+def test_occlusion_age_is_the_frames_since_a_member_agent_last_hit_the_vehicle(urban):
+    """``gt_age``: 0 for a box visible now (or a CAV); for an occluded_recent one the frames back
+    to the last frame a member agent's LiDAR hit it, checked against the world state by hand."""
+    from world4v2x.data.dataset import load_world_state
+
+    cfg, every = _samples(urban, "all")
+    ds = CoopDataset(cfg.data, cfg.wild, "test", root=urban)
+    scns = {s.name: s for s in ds.scenarios}
+    occ, unseen, checked = GT_CLASSES.index("occluded_recent"), GT_CLASSES.index("unseen"), 0
+    for s in every:
+        assert len(s.gt_age) == len(s.gt_boxes)
+        np.testing.assert_array_equal(s.gt_age == 0, ~np.isin(s.gt_class, [occ, unseen]))
+        assert (s.gt_age[s.gt_class == unseen] == -1).all()
+        scn = scns[s.scenario]
+        world = load_world_state(scn)
+        members = {str(a.agent_id) for a in s.agents} | {str(a) for a in s.dropped}
+        for v, age in zip(s.gt_ids[s.gt_class == occ].tolist(), s.gt_age[s.gt_class == occ].tolist()):
+            assert 1 <= age <= cfg.data.recent_frames
+            hits = [members & set(world["frames"][scn.stems[s.frame - k]].get(str(v), {}).get("hits", {}))
+                    for k in range(0, age + 1)]
+            assert hits[age] and not any(hits[:age]), (s.scenario, s.frame, v, age)
+            checked += 1
+    assert checked > 0
+
+
+def test_recall_by_age_bins_the_occluded_recent_boxes_and_compare_bootstraps_it():
+    """A remembers a hidden car for 2 frames, B for none: recall 100 against 0 in the 1-2 bin,
+    0 for both later; ``compare`` reads the age rows, and a result without them (written before
+    the ages existed) still compares on the classes."""
+    from world4v2x.engine.evaluate import run_figures
+    from world4v2x.eval.bootstrap import recall_bootstrap
+    from world4v2x.eval.visibility import recall_by_age
+
+    vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
+
+    def run(memory, ages=True):
+        frames = []
+        for s in range(4):
+            for t in range(8):  # the second car is seen at t = 0 and hidden from t = 1 on
+                gt = np.array([_box(0, 0), _box(15, 4)])
+                pred = [_box(0.1, 0)] + ([_box(15.1, 4)] if t <= memory else [])
+                f = {"pred_boxes": np.array(pred), "pred_scores": np.linspace(0.9, 0.8, len(pred)), "gt_boxes": gt,
+                     "gt_ids": np.array([1, 2]), "gt_class": np.array([vis, occ if t else vis]),
+                     "scenario": f"s{s}", "frame": t}
+                if ages:
+                    f["gt_age"] = np.array([0, t])
+                frames.append(f)
+        return run_figures({"frames": frames, "latency_ms": [1.0] * len(frames), "bytes": [0.0] * len(frames)}, "all")
+
+    a, b = run(2), run(0)
+    assert {k: (r["objects"], r["recall@0.5"]) for k, r in a["recall_by_age"].items()} == {
+        "1-2": (8, 1.0), "3-5": (12, 0.0), "6-10": (8, 0.0), "11+": (0, None)}
+    assert b["recall_by_age"]["1-2"]["recall@0.5"] == 0.0
+    assert a["recall_by_visibility"]["occluded_recent"]["objects"] == 28  # the age rows add no object to the classes
+    out = recall_bootstrap([(a, b)], n_boot=100)
+    assert out["occluded_recent 1-2 frames"]["recall@0.5"]["diff"] == 100.0
+    assert out["occluded_recent 3-5 frames"]["recall@0.5"]["diff"] == 0.0 and "occluded_recent 11+ frames" not in out
+    old = run(0, ages=False)
+    assert "recall_by_age" not in old and recall_by_age([{"gt_age": None}]) is None
+    both = recall_bootstrap([(a, old)], n_boot=100)
+    assert "occluded_recent" in both and not any(k.startswith("occluded_recent ") for k in both)
+
+
 def test_urban_writes_the_opv2v_format_with_buses_parked_at_the_kerb(urban):
     scn = next(p for p in (urban / "test").iterdir() if p.is_dir())
     world = json.loads((scn / "world_state.json").read_text())
@@ -125,8 +188,11 @@ def test_eval_gt_recent_states_it_and_saved_predictions_keep_the_dont_care(urban
     assert res["dont_care"]["boxes"] > 0
     assert "occluded_recent" in res["recall_by_visibility"]
     assert "Ground truth that remembers" in (out / "results.md").read_text()
+    assert sum(r["objects"] for r in res["recall_by_age"].values()) == res["recall_by_visibility"]["occluded_recent"]["objects"]
+    assert "frames out of sight" in (out / "results.md").read_text()
     again = results_from_predictions(out / "predictions" / "sync")
     assert again["ap"] == res["ap"] and again["num_pred"] == res["num_pred"]
+    assert again["recall_by_age"] == res["recall_by_age"]  # the ages travel with the saved predictions
 
 
 def test_compare_bootstraps_recall_by_visibility_class():

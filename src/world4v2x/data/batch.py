@@ -41,6 +41,7 @@ class FrameInput:
     speed: np.ndarray | None = None  # (L,) km/h
     points_sent: int = 0  # raw points the non-ego agents sent (early fusion)
     dc_boxes: np.ndarray | None = None  # (K, 7) don't-care boxes (data.gt = "recent")
+    gt_age: np.ndarray | None = None  # (M,) frames since a member agent last hit the box (data.gt = "all")
 
 
 def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None = None) -> list:
@@ -85,6 +86,7 @@ def prepare_frame(sample: Sample, cfg: Config, rng: np.random.Generator | None =
         gt_class=cls,
         speed=np.array([a.speed for a in sample.agents], dtype=np.float32),
         dc_boxes=dont_care_arrays(sample),
+        gt_age=sample.gt_age,
     )
 
 
@@ -108,6 +110,7 @@ def _early_frame(sample: Sample, cfg: Config, rng) -> FrameInput:
         gt_ids=ids, scenario=sample.scenario, frame=sample.frame, ego_id=sample.ego_id,
         scenario_start=sample.scenario_start, seed=sample.seed, agent_ids=[ego.agent_id], gt_class=cls,
         speed=np.array([ego.speed], np.float32), points_sent=sent, dc_boxes=dont_care_arrays(sample),
+        gt_age=sample.gt_age,
     )
 
 

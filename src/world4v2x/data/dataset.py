@@ -388,6 +388,9 @@ class Sample:
     gt_class: np.ndarray | None = None
     # with data.gt = "recent": (K, 7) the don't-care boxes (vehicles no member agent saw recently)
     dc_boxes: np.ndarray | None = None
+    # with data.gt = "all" / "recent": per GT box the frames since a member agent last hit it (0:
+    # visible now or a CAV; 1..data.recent_frames: occluded_recent; -1: unseen)
+    gt_age: np.ndarray | None = None
 
     @property
     def seed(self) -> int:
@@ -614,13 +617,13 @@ class CoopDataset:
         if len(gt):
             keep = corners_in_range(boxes_to_corners(gt), d.eval_range)
             gt, ids = gt[keep], ids[keep]
-        gt_class = dc_boxes = None
+        gt_class = dc_boxes = gt_age = None
         if d.gt in ("all", "recent"):
-            gt, ids, gt_class = self._all_gt(scn, t, ego, ego_pose, members)
+            gt, ids, gt_class, gt_age = self._all_gt(scn, t, ego, ego_pose, members)
         if d.gt == "recent":  # ground truth that remembers: the unseen vehicles become don't-care
             seen = gt_class != GT_CLASSES.index("unseen")
             dc_boxes = gt[~seen].reshape(-1, 7)
-            gt, ids, gt_class = gt[seen], ids[seen], gt_class[seen]
+            gt, ids, gt_class, gt_age = gt[seen], ids[seen], gt_class[seen], gt_age[seen]
 
         agents, dropped = [], []
         for a in members:
@@ -642,11 +645,12 @@ class CoopDataset:
         else:
             motion = np.eye(4)
         return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped, gt_class,
-                      dc_boxes)
+                      dc_boxes, gt_age)
 
     def _all_gt(self, scn: Scenario, t: int, ego: int, ego_pose: np.ndarray, members: list):
         """``data.gt: all``: every vehicle of the world state within the evaluation range (ego
-        frame at t), CAVs included, the ego itself excluded; with its visibility class."""
+        frame at t), CAVs included, the ego itself excluded; with its visibility class and the
+        frames since a member agent last hit it (0 visible now or a CAV, -1 unseen)."""
         if scn.name not in self._world:
             self._world[scn.name] = load_world_state(scn)
         world = self._world[scn.name]
@@ -656,7 +660,7 @@ class CoopDataset:
         now = world["frames"][scn.stems[t]]
         entries = {int(v): e for v, e in now.items() if int(v) != ego}
         if not entries:
-            return np.zeros((0, 7)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+            return np.zeros((0, 7)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
         try:
             gt, ids = vehicles_to_boxes(entries, ego_pose)
         except (ValueError, TypeError, KeyError) as exc:
@@ -664,19 +668,20 @@ class CoopDataset:
         keep = corners_in_range(boxes_to_corners(gt), self.data.eval_range) if len(gt) else np.zeros(0, bool)
         gt, ids = gt[keep], ids[keep]
         member_keys = {str(a) for a in members}
-        past = [world["frames"][scn.stems[k]] for k in range(max(0, t - self.data.recent_frames), t)]
-        cls = np.zeros(len(ids), np.int64)
+        # the window's frames, most recent first: (frames ago, that frame's vehicles)
+        past = [(t - k, world["frames"][scn.stems[k]]) for k in range(t - 1, max(0, t - self.data.recent_frames) - 1, -1)]
+        cls, age = np.zeros(len(ids), np.int64), np.zeros(len(ids), np.int64)
         for i, v in enumerate(ids.tolist()):
             e = now[str(v)]
             if e.get("cav"):
                 cls[i] = GT_CLASSES.index("cav")
             elif member_keys & set(e.get("hits", {})):
                 cls[i] = GT_CLASSES.index("visible")
-            elif any(member_keys & set(f.get(str(v), {}).get("hits", {})) for f in past):
-                cls[i] = GT_CLASSES.index("occluded_recent")
             else:
-                cls[i] = GT_CLASSES.index("unseen")
-        return gt, ids, cls
+                ago = next((a for a, f in past if member_keys & set(f.get(str(v), {}).get("hits", {}))), -1)
+                cls[i] = GT_CLASSES.index("occluded_recent" if ago > 0 else "unseen")
+                age[i] = ago
+        return gt, ids, cls, age
 
     def visibility(self, scn: Scenario, t: int, ego: int, wild: WildConfig | None = None):
         """The vehicles of ``data.gt: all`` at frame ``t`` (in range, ego frame) as ((M,) ids,
@@ -684,7 +689,7 @@ class CoopDataset:
         wild = wild or self.wild
         metas_t = {a: self._meta(scn, a, t) for a in scn.agents}
         ego_pose = np.asarray(metas_t[ego]["lidar_pose"], dtype=np.float64)
-        _, ids, cls = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
+        _, ids, cls, _ = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
         return ids, cls
 
     def world_vehicles(self, scn: Scenario, t: int, ego: int):

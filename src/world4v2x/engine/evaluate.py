@@ -14,7 +14,7 @@ from ..config import Config, WildConfig
 from ..data import CoopDataset, StreamDataset, collate, dont_care_arrays, ground_truth_arrays, loader_iter
 from ..eval import evaluate, frame_bytes, summarize_comm, temporal_stability
 from ..eval.ghosts import ghost_rate
-from ..data.dataset import GT_CLASSES, WORLD_STATE_FILE
+from ..data.dataset import WORLD_STATE_FILE
 from ..eval.evidence import EvidenceGate
 from .inference import boxes_from_output
 
@@ -61,7 +61,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
                 torch.cuda.synchronize(dev)
             lat.append(1000.0 * (time.perf_counter() - t0))
             nbytes.append(frame_bytes(out.messages[0]) + gate.message_bytes(0))
-            frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes),
+            frames.append({"pred_boxes": boxes, "pred_scores": scores, **_gt_record(fin.gt_boxes, fin.gt_ids, fin.gt_class, fin.dc_boxes, fin.gt_age),
                            "scenario": fin.scenario, "frame": fin.frame, "ego_id": int(fin.ego_id),
                            "agent_ids": [int(a) for a in fin.agent_ids]})
             if keep_outputs is not None:
@@ -86,10 +86,12 @@ def attach_world(frames: list, base: CoopDataset) -> bool:
     return True
 
 
-def _gt_record(boxes, ids, cls, dc=None) -> dict:
+def _gt_record(boxes, ids, cls, dc=None, age=None) -> dict:
     rec = {"gt_boxes": boxes.astype(np.float64), "gt_ids": ids, "gt_class": cls}
     if dc is not None:  # data.gt: recent
         rec["dc_boxes"] = dc.astype(np.float64)
+    if age is not None:  # data.gt: all / recent
+        rec["gt_age"] = np.asarray(age, np.int64)
     return rec
 
 
@@ -165,8 +167,8 @@ def relabel(run: dict, cfg: Config, wild: WildConfig, split: str, root=None) -> 
             raise ValueError(f"relabel: the run's frame {rec['scenario']}/{rec['frame']} is not the stream's "
                              f"{scn.name}/{t} ({base.root}/{split})")
         sample = base.sample(scn, t, ego, wild)
-        rec = {k: v for k, v in rec.items() if k != "dc_boxes"}
-        frames.append({**rec, **_gt_record(*ground_truth_arrays(sample), dont_care_arrays(sample))})
+        rec = {k: v for k, v in rec.items() if k not in ("dc_boxes", "gt_age")}
+        frames.append({**rec, **_gt_record(*ground_truth_arrays(sample), dont_care_arrays(sample), sample.gt_age)})
     return {**run, "frames": frames}
 
 
@@ -189,10 +191,12 @@ def run_figures(run: dict, gt: str, score_threshold: float | None = None) -> dic
                             "detections_removed": int(dets - res["num_pred"])}
     if gt in ("all", "recent"):
         from ..eval import ap_by_distance, recall_by_visibility
-        from ..eval.visibility import recall_counts
+        from ..eval.visibility import recall_by_age, recall_classes, recall_counts
 
         res["recall_by_visibility"] = recall_by_visibility(run["frames"])
-        res["recall_counts"] = {"classes": list(GT_CLASSES), "thresholds": ["0.5", "0.7"],
+        if (by_age := recall_by_age(run["frames"])) is not None:
+            res["recall_by_age"] = by_age
+        res["recall_counts"] = {"classes": recall_classes(run["frames"]), "thresholds": ["0.5", "0.7"],
                                 "per_scenario": recall_counts(run["frames"])}
         res["ap_by_distance"] = ap_by_distance(run["frames"])
     lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)

@@ -251,13 +251,15 @@ def recall_bootstrap(pairs: list, n_boot: int = 2000, seed: int = 0, level: floa
         if set(res_a["recall_counts"]["per_scenario"]) != set(res_b["recall_counts"]["per_scenario"]):
             raise CompareError("the two results' recall counts cover different scenarios: same split needed")
     rc = pairs[0][0]["recall_counts"]
-    classes, thr = rc["classes"], rc["thresholds"]
+    thr = rc["thresholds"]
+    # the rows every result counts (results written before the occlusion-age rows have the classes only)
+    classes = [c for c in rc["classes"] if all(c in r["recall_counts"]["classes"] for pr in pairs for r in pr)]
     names = sorted(rc["per_scenario"])
 
     def counts(r):
-        per = r["recall_counts"]["per_scenario"]
-        return (np.array([per[n]["objects"] for n in names], dtype=np.float64),  # (S, C)
-                np.array([per[n]["hits"] for n in names], dtype=np.float64))  # (S, T, C)
+        per, cols = r["recall_counts"]["per_scenario"], [r["recall_counts"]["classes"].index(c) for c in classes]
+        return (np.array([per[n]["objects"] for n in names], dtype=np.float64)[:, cols],  # (S, C)
+                np.array([per[n]["hits"] for n in names], dtype=np.float64)[:, :, cols])  # (S, T, C)
 
     recs = [(counts(a), counts(b)) for a, b in pairs]
     present = recs[0][0][0].sum(axis=0) > 0

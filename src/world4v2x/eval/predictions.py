@@ -15,6 +15,9 @@ Per scenario, frames in stream order; ragged per-frame lists are stored flat wit
 ``gt_boxes``        (M, 7) float32 ground truth in the same frame (``gt_offsets``)
 ``gt_ids``          (M,) CARLA actor ids; ``gt_class`` (M,) visibility class index where the
                     ground truth has one (``data.gt: all`` / ``recent``), else -1
+``gt_age``          (M,) frames since a member agent last hit the box (0 visible now or a CAV,
+                    1.. occluded_recent, -1 unseen; ``gt_has_age`` in the index, written with
+                    ``data.gt: all`` / ``recent``; files without it load with ``gt_age`` None)
 ``dc_boxes``        (K, 7) float32 don't-care boxes (``dc_offsets``; ``data.gt: recent`` only)
 ``world_boxes``     (W, 7) float32 every vehicle of the simulator's world state, ego frame
                     (``world_offsets``), and ``ego_pose`` (F, 4, 4) ego LiDAR to world: what the
@@ -67,9 +70,10 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
         by_scn.setdefault(f["scenario"], []).append(i)
     has_class = any(f.get("gt_class") is not None for f in frames)
     has_dc = any(f.get("dc_boxes") is not None for f in frames)
+    has_age = bool(frames) and all(f.get("gt_age") is not None for f in frames)
     has_world = bool(frames) and all(f.get("world_boxes") is not None for f in frames)
     index = {"format": FORMAT, "box_layout": BOX_LAYOUT, "setting": setting, "gt_has_class": has_class,
-             "gt_has_dont_care": has_dc, "has_world_state": has_world, "context": context, "scenarios": {}}
+             "gt_has_dont_care": has_dc, "gt_has_age": has_age, "has_world_state": has_world, "context": context, "scenarios": {}}
     for scn, idx in by_scn.items():
         fr = [frames[i] for i in idx]
         cls = [f["gt_class"] if f.get("gt_class") is not None else np.full(len(f["gt_boxes"]), -1) for f in fr]
@@ -89,6 +93,8 @@ def save_predictions(run: dict, out_dir, setting: str, context: dict, stems: dic
             "bytes": np.asarray([run["bytes"][i] for i in idx], np.float64),
             "latency_ms": np.asarray([run["latency_ms"][i] for i in idx], np.float64),
         }
+        if has_age:
+            arrays["gt_age"] = _stack([f["gt_age"] for f in fr], None, np.int64)
         if has_world:
             arrays["world_boxes"] = _stack([f["world_boxes"] for f in fr], 7, np.float32)
             arrays["world_offsets"] = _offsets([len(f["world_boxes"]) for f in fr])
@@ -129,11 +135,13 @@ def load_predictions(path) -> dict:
     """A predictions folder (or its index.json) -> ``{"setting", "context", "frames": [...]}``,
     the frames in stream order, each with ``scenario``, ``frame``, ``stem``, ``ego_id``,
     ``agent_ids``, ``pred_boxes``, ``pred_scores``, ``gt_boxes``, ``gt_ids``, ``gt_class``
-    (None where the ground truth has no class), ``bytes`` and ``latency_ms``."""
+    (None where the ground truth has no class), ``gt_age`` (None where the file has none),
+    ``bytes`` and ``latency_ms``."""
     folder, doc = _index(path)
     has_class = bool(doc.get("gt_has_class"))
     has_dc = bool(doc.get("gt_has_dont_care"))
     has_world = bool(doc.get("has_world_state"))
+    has_age = bool(doc.get("gt_has_age"))
     frames = []
     for scn, entry in doc["scenarios"].items():
         f = folder / str(entry.get("file", ""))
@@ -143,7 +151,7 @@ def load_predictions(path) -> dict:
         except (OSError, ValueError, KeyError, EOFError) as exc:
             raise PredictionsError(f"{f}: cannot read the scenario's predictions ({exc})") from exc
         need = ("frame", "stem", "ego_id", "agent_ids", "agent_offsets", "boxes", "scores", "det_offsets", "gt_boxes",
-                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms") + (("dc_boxes", "dc_offsets") if has_dc else ()) + (("world_boxes", "world_offsets", "ego_pose") if has_world else ())
+                "gt_ids", "gt_class", "gt_offsets", "bytes", "latency_ms") + (("gt_age",) if has_age else ()) + (("dc_boxes", "dc_offsets") if has_dc else ()) + (("world_boxes", "world_offsets", "ego_pose") if has_world else ())
         missing = [k for k in need if k not in a]
         if missing:
             raise PredictionsError(f"{f}: lacks the array(s) {', '.join(missing)}")
@@ -151,6 +159,8 @@ def load_predictions(path) -> dict:
         for k in ("agent_offsets", "det_offsets", "gt_offsets") + (("dc_offsets",) if has_dc else ()) + (("world_offsets",) if has_world else ()):
             if len(a[k]) != n + 1:
                 raise PredictionsError(f"{f}: '{k}' has {len(a[k])} entries, expected frames + 1 = {n + 1}")
+        if has_age and len(a["gt_age"]) != len(a["gt_ids"]):
+            raise PredictionsError(f"{f}: 'gt_age' has {len(a['gt_age'])} entries, expected one per GT box ({len(a['gt_ids'])})")
         ao, do, go = a["agent_offsets"], a["det_offsets"], a["gt_offsets"]
         for i in range(n):
             frames.append({
@@ -161,6 +171,7 @@ def load_predictions(path) -> dict:
                 "gt_boxes": a["gt_boxes"][go[i]:go[i + 1]].astype(np.float64),
                 "gt_ids": a["gt_ids"][go[i]:go[i + 1]],
                 "gt_class": a["gt_class"][go[i]:go[i + 1]] if has_class else None,
+                "gt_age": a["gt_age"][go[i]:go[i + 1]] if has_age else None,
                 "bytes": float(a["bytes"][i]), "latency_ms": float(a["latency_ms"][i]),
             })
             if has_dc:

@@ -58,9 +58,15 @@ def visibility_table(results: dict) -> str:
         head = "Ground truth: every vehicle in range, CAVs included (`--gt all`)."
     out = [f"{head} Recall of the detections behind the AP figure, by class:", "",
            "| class | objects | recall@0.5 | recall@0.7 |", "|---|---|---|---|"]
+    cell = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
     for name, r in rv.items():
-        cell = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
         out.append(f"| {name} | {r['objects']} | {cell(r['recall@0.5'])} | {cell(r['recall@0.7'])} |")
+    ra = results.get("recall_by_age")
+    if ra:
+        out += ["", "Recall of the occluded_recent vehicles by the frames since a member agent last hit them (10 Hz):", "",
+                "| frames out of sight | objects | recall@0.5 | recall@0.7 |", "|---|---|---|---|"]
+        for name, r in ra.items():
+            out.append(f"| {name} | {r['objects']} | {cell(r['recall@0.5'])} | {cell(r['recall@0.7'])} |")
     if ad:
         out += ["", "| distance from the ego (m) | GT | AP@0.5 (global) | AP@0.7 (global) |", "|---|---|---|---|"]
         for name, r in ad.items():

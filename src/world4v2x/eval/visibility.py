@@ -1,4 +1,5 @@
-"""What a world model is for: recall by visibility class and AP by distance from the ego.
+"""What a world model is for: recall by visibility class, recall of the occluded_recent vehicles
+by how long they have been out of sight (``gt_age``), and AP by distance from the ego.
 
 Needs frames evaluated with ``data.gt: all`` (every vehicle in range, CAVs included) or
 ``recent`` (the unseen ones don't-care, so their class has no objects), each frame
@@ -15,6 +16,32 @@ from ..data.dataset import GT_CLASSES
 from .ap import check_frames, evaluate, match_frame
 
 DISTANCE_BINS = ((0.0, 30.0), (30.0, 50.0), (50.0, float("inf")))
+# how long a vehicle has been out of every member agent's sight: frames since the last hit (10 Hz),
+# the occluded_recent boxes only; the last bin is open
+AGE_BINS = ((1, 2), (3, 5), (6, 10), (11, None))
+
+
+def age_bin_names(bins=AGE_BINS) -> list[str]:
+    """The recall rows of the occlusion-age bins: ``occluded_recent 1-2 frames``, ..., ``11+``."""
+    return [f"occluded_recent {a}-{b} frames" if b is not None else f"occluded_recent {a}+ frames" for a, b in bins]
+
+
+def _has_age(frames) -> bool:
+    return bool(frames) and all(f.get("gt_age") is not None for f in frames)
+
+
+def recall_classes(frames, bins=AGE_BINS) -> list[str]:
+    """The rows ``recall_counts`` counts: the visibility classes, then the occlusion-age bins
+    where every frame carries ``gt_age`` (evaluations of data.gt = all / recent)."""
+    return list(GT_CLASSES) + (age_bin_names(bins) if _has_age(frames) else [])
+
+
+def _age_rows(age: np.ndarray, bins) -> np.ndarray:
+    """(M,) frames since the last hit -> (M,) row index among the age bins (after the classes), -1 outside them."""
+    row = np.full(len(age), -1, np.int64)
+    for j, (a, b) in enumerate(bins):
+        row[(age >= a) & ((age <= b) if b is not None else True)] = len(GT_CLASSES) + j
+    return row
 
 
 def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
@@ -32,28 +59,59 @@ def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
     return out
 
 
-def recall_counts(frames, thresholds=(0.5, 0.7)) -> dict:
-    """Per scenario ``{"objects": [n per class], "hits": [[matched per class] per threshold]}``
-    (classes in ``GT_CLASSES`` order): what ``recall_by_visibility`` sums, and what ``compare``
-    resamples for the recall intervals."""
+def recall_counts(frames, thresholds=(0.5, 0.7), bins=AGE_BINS) -> dict:
+    """Per scenario ``{"objects": [n per row], "hits": [[matched per row] per threshold]}``, rows
+    in ``recall_classes`` order (the visibility classes, then the occlusion-age bins of the
+    occluded_recent boxes where the frames carry ``gt_age``): what ``recall_by_visibility`` and
+    ``recall_by_age`` sum, and what ``compare`` resamples for the recall intervals."""
     data = check_frames(frames)
     thr = tuple(float(t) for t in thresholds)
+    n_rows = len(recall_classes(frames, bins))
     per: dict = {}
     for f, (pb, ps, gt) in zip(frames, data):
+        where = f"frame {f.get('scenario')}/{f.get('frame')}"
         cls = f.get("gt_class")
         if cls is None:
-            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: no 'gt_class' (evaluate with data.gt=all or recent)")
+            raise ValueError(f"{where}: no 'gt_class' (evaluate with data.gt=all or recent)")
         cls = np.asarray(cls, dtype=np.int64)
         if len(cls) != len(gt):
-            raise ValueError(f"frame {f.get('scenario')}/{f.get('frame')}: {len(cls)} classes for {len(gt)} GT boxes")
-        rec = per.setdefault(str(f.get("scenario", "")), {"objects": np.zeros(len(GT_CLASSES), np.int64),
-                                                          "hits": np.zeros((len(thr), len(GT_CLASSES)), np.int64)})
-        rec["objects"] += np.bincount(cls, minlength=len(GT_CLASSES))
+            raise ValueError(f"{where}: {len(cls)} classes for {len(gt)} GT boxes")
+        rows = [cls]
+        if n_rows > len(GT_CLASSES):
+            age = np.asarray(f["gt_age"], dtype=np.int64)
+            if len(age) != len(gt):
+                raise ValueError(f"{where}: {len(age)} occlusion ages ('gt_age') for {len(gt)} GT boxes")
+            age = np.where(cls == GT_CLASSES.index("occluded_recent"), age, -1)
+            rows.append(_age_rows(age, bins))
+        rec = per.setdefault(str(f.get("scenario", "")), {"objects": np.zeros(n_rows, np.int64),
+                                                          "hits": np.zeros((len(thr), n_rows), np.int64)})
         _, _, gt_of = match_frame(pb, ps, gt, thr, return_gt=True)
-        for k in range(len(thr)):
-            matched = gt_of[k][gt_of[k] >= 0]
-            rec["hits"][k] += np.bincount(cls[matched], minlength=len(GT_CLASSES))
+        for r in rows:
+            rec["objects"] += np.bincount(r[r >= 0], minlength=n_rows)
+            for k in range(len(thr)):
+                matched = r[gt_of[k][gt_of[k] >= 0]]
+                rec["hits"][k] += np.bincount(matched[matched >= 0], minlength=n_rows)
     return {n: {"objects": r["objects"].tolist(), "hits": r["hits"].tolist()} for n, r in per.items()}
+
+
+def recall_by_age(frames, thresholds=(0.5, 0.7), bins=AGE_BINS) -> dict | None:
+    """How long the occluded_recent vehicles are still found: ``{"1-2": {"frames": [1, 2],
+    "objects": n, "recall@0.5": r, "recall@0.7": r}, ...}`` by frames since a member agent last
+    hit the box; None where the frames carry no ``gt_age`` (older saved predictions)."""
+    if not _has_age(frames):
+        return None
+    per = recall_counts(frames, thresholds, bins)
+    thr = tuple(float(t) for t in thresholds)
+    total = np.sum([p["objects"] for p in per.values()], axis=0, dtype=np.int64)
+    hit = np.sum([p["hits"] for p in per.values()], axis=0, dtype=np.int64)
+    out = {}
+    for j, (a, b) in enumerate(bins):
+        c = len(GT_CLASSES) + j
+        row = {"frames": [a, b], "objects": int(total[c])}
+        for k, t in enumerate(thr):
+            row[f"recall@{t:g}"] = float(hit[k, c] / total[c]) if total[c] else None
+        out[f"{a}-{b}" if b is not None else f"{a}+"] = row
+    return out
 
 
 def ap_by_distance(frames, bins=DISTANCE_BINS, thresholds=(0.5, 0.7)) -> dict:
