@@ -222,6 +222,7 @@ def test_stats_counts_the_visibility_classes_and_points_per_box(tiny_data, tmp_p
     cfg = _cfg(tiny_data)
     s = split_stats(cfg, "test")
     assert s["vehicles_in_range"] == s["visible"] + s["occluded_recent"] + s["unseen"] and s["world_state"]
+    assert sum(s["occluded_recent_by_age"].values()) == s["occluded_recent"] and "1-2" in s["occluded_recent_by_age"]
     ds = CoopDataset(cfg.data, cfg.wild, "test")
     n_gt = sum(len(ds.sample(scn, t, ego).gt_boxes) for scn, t, ego in ds.stream())
     assert s["gt_boxes"] == n_gt and s["frames"] == sum(len(x) for x in ds.scenarios)
@@ -230,7 +231,8 @@ def test_stats_counts_the_visibility_classes_and_points_per_box(tiny_data, tmp_p
     assert main(["-q", "stats", str(tiny_data), "--config", "tiny", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert set(doc) == {"train", "validate", "test"} and doc["test"]["vehicles_in_range"] == s["vehicles_in_range"]
-    assert "occluded_recent" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "occluded_recent" in printed and "1-2 frames" in printed
     assert main(["-q", "stats", str(tiny_data), "--config", "tiny", "--json", str(out)]) == 2  # not replaced
     # without --config: the config named like the preset that wrote the data (tiny), its window stated
     from world4v2x.data.stats import preset_config

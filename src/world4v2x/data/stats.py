@@ -1,7 +1,8 @@
 """``world4v2x stats``: what a dataset holds, per split: ground truth per frame (the field's
 protocol), the vehicles within the ego's evaluation range by visibility class (the classes of
-``--gt all``; CAVs counted apart), LiDAR points per GT box and agents per frame. Read in the sync
-setting with the test ego of each scenario (the evaluation stream)."""
+``--gt all``; CAVs counted apart), the occluded_recent ones by frames out of sight, LiDAR points
+per GT box and agents per frame. Read in the sync setting with the test ego of each scenario (the
+evaluation stream)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from ..config import Config
 from ..geometry import points_in_boxes, relative_transform, transform_points
-from .dataset import GT_CLASSES, SPLITS, WORLD_STATE_FILE, CoopDataset, index_split
+from .dataset import AGE_BINS, GT_CLASSES, SPLITS, WORLD_STATE_FILE, CoopDataset, age_bin_label, index_split
 
 
 def _summary(values) -> dict:
@@ -32,6 +33,7 @@ def split_stats(cfg: Config, split: str) -> dict:
     every = CoopDataset(dataclasses.replace(cfg.data, gt="all"), sync, split) if has_world else None
     gt_per_frame, agents, points = [], [], []
     classes = dict.fromkeys(GT_CLASSES, 0)
+    ages = {age_bin_label(a, b): 0 for a, b in AGE_BINS}
     for scn, t, ego in std.stream():
         s = std.sample(scn, t, ego, sync)
         gt_per_frame.append(len(s.gt_boxes))
@@ -42,15 +44,19 @@ def split_stats(cfg: Config, split: str) -> dict:
             if clouds:
                 points.extend(points_in_boxes(np.concatenate(clouds), s.gt_boxes).tolist())
         if every is not None:
-            for c in every.sample(scn, t, ego, sync).gt_class.tolist():
+            e = every.sample(scn, t, ego, sync)
+            for c, age in zip(e.gt_class.tolist(), e.gt_age.tolist()):
                 classes[GT_CLASSES[c]] += 1
+                if GT_CLASSES[c] == "occluded_recent":
+                    a, b = next((a, b) for a, b in AGE_BINS if age >= a and (b is None or age <= b))
+                    ages[age_bin_label(a, b)] += 1
     out = {"scenarios": len(scenarios), "frames": len(gt_per_frame), "gt_per_frame": _summary(gt_per_frame),
            "gt_boxes": int(sum(gt_per_frame)), "points_per_gt_box": _summary(points), "agents_per_frame": _summary(agents),
            "world_state": has_world, "recent_frames": cfg.data.recent_frames}
     if has_world:
         in_range = sum(classes[c] for c in GT_CLASSES if c != "cav")
         out.update({"vehicles_in_range": in_range, **{c: classes[c] for c in GT_CLASSES if c != "cav"},
-                    "cavs_in_range": classes["cav"],
+                    "cavs_in_range": classes["cav"], "occluded_recent_by_age": ages,
                     "occluded_recent_fraction": classes["occluded_recent"] / in_range if in_range else None})
     else:
         out.update({"vehicles_in_range": None, "visible": None, "occluded_recent": None, "unseen": None})
@@ -129,4 +135,10 @@ def stats_table(stats: dict) -> str:
                      f"{f(s['vehicles_in_range'])} | {f(s['visible'])} | {f(s['occluded_recent'])} | {f(s['unseen'])} | "
                      f"{'-' if frac is None else f'{100 * frac:.1f}'} | {f(s['points_per_gt_box']['median'])} | "
                      f"{f(s['agents_per_frame']['mean'])} |")
+    aged = {split: s["occluded_recent_by_age"] for split, s in stats.items() if s.get("occluded_recent_by_age")}
+    if aged:
+        bins = list(next(iter(aged.values())))
+        lines += ["", "occluded_recent by the frames since a member agent last hit the vehicle (10 Hz):", "",
+                  "| split | " + " | ".join(f"{b} frames" for b in bins) + " |", "|---|" + "---|" * len(bins)]
+        lines += [f"| {split} | " + " | ".join(str(a[b]) for b in bins) + " |" for split, a in aged.items()]
     return "\n".join(lines) + "\n"

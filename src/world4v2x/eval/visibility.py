@@ -12,18 +12,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.dataset import GT_CLASSES
+from ..data.dataset import AGE_BINS, GT_CLASSES, age_bin_label
 from .ap import check_frames, evaluate, match_frame
 
 DISTANCE_BINS = ((0.0, 30.0), (30.0, 50.0), (50.0, float("inf")))
-# how long a vehicle has been out of every member agent's sight: frames since the last hit (10 Hz),
-# the occluded_recent boxes only; the last bin is open
-AGE_BINS = ((1, 2), (3, 5), (6, 10), (11, None))
 
 
 def age_bin_names(bins=AGE_BINS) -> list[str]:
     """The recall rows of the occlusion-age bins: ``occluded_recent 1-2 frames``, ..., ``11+``."""
-    return [f"occluded_recent {a}-{b} frames" if b is not None else f"occluded_recent {a}+ frames" for a, b in bins]
+    return [f"occluded_recent {age_bin_label(a, b)} frames" for a, b in bins]
 
 
 def _has_age(frames) -> bool:
@@ -110,7 +107,7 @@ def recall_by_age(frames, thresholds=(0.5, 0.7), bins=AGE_BINS) -> dict | None:
         row = {"frames": [a, b], "objects": int(total[c])}
         for k, t in enumerate(thr):
             row[f"recall@{t:g}"] = float(hit[k, c] / total[c]) if total[c] else None
-        out[f"{a}-{b}" if b is not None else f"{a}+"] = row
+        out[age_bin_label(a, b)] = row
     return out
 
 
