@@ -41,7 +41,7 @@ class FrameInput:
     speed: np.ndarray | None = None  # (L,) km/h
     points_sent: int = 0  # raw points the non-ego agents sent (early fusion)
     dc_boxes: np.ndarray | None = None  # (K, 7) don't-care boxes (data.gt = "recent")
-    gt_age: np.ndarray | None = None  # (M,) frames since a member agent last hit the box (data.gt = "all")
+    gt_age: np.ndarray | None = None  # (M,) frames since a member agent last hit the box (data.gt = "all" / "recent")
 
 
 def voxelize_agents(points: list, cfg: Config, rng: np.random.Generator | None = None) -> list:

@@ -399,14 +399,15 @@ class Sample:
 
 
 GT_CLASSES = ("visible", "occluded_recent", "unseen", "cav")
+WORLD_STATE_FILE = "world_state.json"
 # how long an occluded_recent vehicle has been out of every member agent's sight: bins of its
 # ``gt_age`` (frames since the last hit, 10 Hz); the last bin is open
 AGE_BINS = ((1, 2), (3, 5), (6, 10), (11, None))
 
 
 def age_bin_label(a: int, b: int | None) -> str:
+    """A bin's name: ``1-2``, ..., ``11+`` for the open last bin."""
     return f"{a}-{b}" if b is not None else f"{a}+"
-WORLD_STATE_FILE = "world_state.json"
 
 
 def load_world_state(scn: "Scenario") -> dict | None:
