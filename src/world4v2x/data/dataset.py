@@ -405,6 +405,15 @@ WORLD_STATE_FILE = "world_state.json"
 AGE_BINS = ((1, 2), (3, 5), (6, 10), (11, None))
 
 
+def age_bin_index(ages, bins=AGE_BINS) -> np.ndarray:
+    """(M,) occlusion ages (``gt_age``) -> (M,) index of each one's bin in ``bins``, -1 outside them."""
+    ages = np.asarray(ages, np.int64)
+    idx = np.full(len(ages), -1, np.int64)
+    for j, (a, b) in enumerate(bins):
+        idx[(ages >= a) & ((ages <= b) if b is not None else True)] = j
+    return idx
+
+
 def age_bin_label(a: int, b: int | None) -> str:
     """A bin's name: ``1-2``, ..., ``11+`` for the open last bin."""
     return f"{a}-{b}" if b is not None else f"{a}+"

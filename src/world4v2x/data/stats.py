@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import Config
 from ..geometry import points_in_boxes, relative_transform, transform_points
-from .dataset import AGE_BINS, GT_CLASSES, SPLITS, WORLD_STATE_FILE, CoopDataset, age_bin_label, index_split
+from .dataset import AGE_BINS, GT_CLASSES, SPLITS, WORLD_STATE_FILE, CoopDataset, age_bin_index, age_bin_label, index_split
 
 
 def _summary(values) -> dict:
@@ -45,11 +45,11 @@ def split_stats(cfg: Config, split: str) -> dict:
                 points.extend(points_in_boxes(np.concatenate(clouds), s.gt_boxes).tolist())
         if every is not None:
             e = every.sample(scn, t, ego, sync)
-            for c, age in zip(e.gt_class.tolist(), e.gt_age.tolist()):
+            for c in e.gt_class.tolist():
                 classes[GT_CLASSES[c]] += 1
-                if GT_CLASSES[c] == "occluded_recent":
-                    a, b = next((a, b) for a, b in AGE_BINS if age >= a and (b is None or age <= b))
-                    ages[age_bin_label(a, b)] += 1
+            occ = e.gt_age[e.gt_class == GT_CLASSES.index("occluded_recent")]
+            for j in age_bin_index(occ).tolist():
+                ages[age_bin_label(*AGE_BINS[j])] += 1
     out = {"scenarios": len(scenarios), "frames": len(gt_per_frame), "gt_per_frame": _summary(gt_per_frame),
            "gt_boxes": int(sum(gt_per_frame)), "points_per_gt_box": _summary(points), "agents_per_frame": _summary(agents),
            "world_state": has_world, "recent_frames": cfg.data.recent_frames}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.dataset import AGE_BINS, GT_CLASSES, age_bin_label
+from ..data.dataset import AGE_BINS, GT_CLASSES, age_bin_index, age_bin_label
 from .ap import check_frames, evaluate, match_frame
 
 DISTANCE_BINS = ((0.0, 30.0), (30.0, 50.0), (50.0, float("inf")))
@@ -35,10 +35,8 @@ def recall_classes(frames, bins=AGE_BINS) -> list[str]:
 
 def _age_rows(age: np.ndarray, bins) -> np.ndarray:
     """(M,) frames since the last hit -> (M,) row index among the age bins (after the classes), -1 outside them."""
-    row = np.full(len(age), -1, np.int64)
-    for j, (a, b) in enumerate(bins):
-        row[(age >= a) & ((age <= b) if b is not None else True)] = len(GT_CLASSES) + j
-    return row
+    idx = age_bin_index(age, bins)
+    return np.where(idx >= 0, len(GT_CLASSES) + idx, -1)
 
 
 def recall_by_visibility(frames, thresholds=(0.5, 0.7)) -> dict:
