@@ -170,6 +170,22 @@ def test_the_ego_graph_feeds_back_the_fused_map_where_the_model_does(tiny_data, 
         _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
 
 
+def test_the_agent_graph_sends_the_measured_observability_where_the_model_does(tiny_data, tmp_path):
+    """``model.som.measured``: the agent graph's mask is M * O from its own pillars, streamed like PyTorch."""
+    torch.manual_seed(5)
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.cdr.inference_noise=false", "model.som.measured=true"])
+    model = build_model(cfg)
+    _random_stats(model)
+    ck = save_checkpoint(tmp_path / "measured.pt", model=model, cfg=cfg)
+    export_onnx(ck, tmp_path / "measured.onnx")
+    model, cfg, _ = load_trained(ck, FP32, device="cpu")
+    ort = OnnxRuntimeModel(model, cfg, tmp_path / "measured.onnx")
+    ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
+    for i in range(3):
+        batch = collate([ds[i]])
+        _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
+
+
 def test_eval_backend_onnxruntime_gives_the_same_ap(tiny_model, tiny_data, tmp_path, capsys):
     ck, folder = tiny_model
     assert folder == Path(ck).with_name("m.onnx")  # the default place: found without --onnx

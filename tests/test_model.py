@@ -11,7 +11,7 @@ from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
 from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
-from world4v2x.models.observability import normalise_and_scale
+from world4v2x.models.observability import measured_observability, normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
 
 
@@ -83,6 +83,40 @@ def test_som_normalise_and_scale():
     m = normalise_and_scale(c, 0.1)
     torch.testing.assert_close(m, torch.tensor([[[[0.1, 0.1 + 0.9 * 0.25], [0.1 + 0.9 * 0.5, 1.0]]]]))
     assert torch.all(normalise_and_scale(torch.full((1, 1, 2, 2), 0.3), 0.1) == 1)
+
+
+def test_measured_observability_marks_the_cells_rays_reached():
+    coords = torch.tensor([[0, 0, 0], [0, 5, 7], [1, 9, 9]])  # (row, iy, ix) on a 10 x 10 pillar grid
+    o = measured_observability(coords, 2, (10, 10), (5, 5), dilation=0)  # stride-2 feature cells
+    assert o.shape == (2, 1, 5, 5)
+    assert o[0, 0].nonzero().tolist() == [[0, 0], [2, 3]] and o[1, 0].nonzero().tolist() == [[4, 4]]
+    o = measured_observability(coords[:1], 1, (10, 10), (10, 10), dilation=1)
+    assert o[0, 0].nonzero().tolist() == [[0, 0], [0, 1], [1, 0], [1, 1]]
+    assert measured_observability(coords[:0], 1, (10, 10), (10, 10)).sum() == 0
+
+
+def test_measured_som_mask_is_zero_where_no_pillar(tiny_cfg, clip_steps):
+    torch.manual_seed(0)
+    learned = build_model(tiny_cfg).eval()
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.som.measured=true",
+                               "model.som.measured_dilation=0"])
+    measured = build_model(cfg).eval()
+    measured.load_state_dict(learned.state_dict())  # no new weights: every checkpoint loads
+    b = clip_steps[0]
+    with torch.no_grad():
+        a, m = learned(b), measured(b)
+    rows = int(b.record_len.sum())
+    ego_occ = measured.observed(b.pillar_coords, rows, a.x_hat.new_zeros((rows, 1, *a.x_hat.shape[-2:])))
+    ego_occ = ego_occ[[int(r) for r in np.cumsum([0] + b.record_len.tolist()[:-1])]]
+    assert 0 < float(ego_occ.mean()) < 1
+    # M^ = max_j warp(M_j O_j) <= the learned M^; at least the floor m_min where the ego's own
+    # rays reached, 0 where no agent's did
+    assert torch.all(m.m_hat <= a.m_hat + 1e-6)
+    assert float(m.m_hat[ego_occ > 0].min()) >= cfg.model.som.m_min - 1e-6
+    assert 0 < float((m.m_hat == 0).float().mean()) < 1 and float((m.m_hat == a.m_hat).float().mean()) > 0.2
+    torch.testing.assert_close(m.x_hat, a.x_hat)  # the features stay X * M
+    with pytest.raises(ConfigError, match="model.som.measured_dilation"):
+        load_config("tiny", ["model.som.measured_dilation=-1"])
 
 
 def test_shapes_and_determinism(tiny_cfg, clip_steps):

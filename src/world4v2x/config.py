@@ -111,6 +111,11 @@ class SOMConfig:
     enabled: bool = True
     m_min: float = 0.1
     kernel_size: int = 3
+    # M_j <- M_j * O_j: the mask also says where agent j's LiDAR returned points (O_j = 1 in a cell
+    # with a pillar or within measured_dilation cells of it, 0 in the shadows), so the CDR mixes by
+    # its occluded-branch prediction wherever no agent saw (eq. 7); false: the learned mask alone
+    measured: bool = False
+    measured_dilation: int = 1
 
 
 @dataclass
@@ -444,7 +449,8 @@ class Config:
         ("model.encoder.layer_strides", 1, None, True), ("model.encoder.num_filters", 1, None, True),
         ("model.encoder.upsample_strides", 1, None, True), ("model.encoder.num_upsample_filters", 1, None, True),
         ("model.encoder.shrink_channels", 0, None, True), ("model.encoder.shrink_stride", 1, 2, True),
-        ("model.som.kernel_size", 1, None, True), ("model.tce.hidden_channels", 1, None, True),
+        ("model.som.kernel_size", 1, None, True), ("model.som.measured_dilation", 0, None, True),
+        ("model.tce.hidden_channels", 1, None, True),
         ("model.tce.phi_layers", 1, None, True), ("model.tce.gru_layers", 1, None, True),
         ("model.cdr.hidden_channels", 1, None, True), ("model.cdr.body_layers", 1, None, True),
         ("model.cdr.unet_levels", 1, 5, True), ("model.cdr.time_embed_dim", 2, None, True),

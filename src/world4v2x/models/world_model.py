@@ -29,7 +29,7 @@ from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
 from .heads import BEVGrid, CenterPointHead, heatmap_branch
 from .memory import TemporalConsistencyEncoder
-from .observability import SpatialObservabilityMask
+from .observability import SpatialObservabilityMask, measured_observability
 from .outputs import ModelOutput, WorldState
 from .refine import DDIMScheduler, build_denoiser
 
@@ -84,7 +84,9 @@ class World4V2X(nn.Module):
         )
         ch = self.encoder.out_channels
         self.channels = ch
-        self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size, enabled=m.som.enabled)
+        self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size,
+                                            enabled=m.som.enabled, measured=m.som.measured)
+        self.measured_dilation = m.som.measured_dilation
         self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
         self.fusion = build_fusion(m.fusion, ch)
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
@@ -170,7 +172,7 @@ class World4V2X(nn.Module):
                 state = self._prepare_state(state, batch, x)
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
         with self.timer("som"):
-            x, m, _ = self.som(x)
+            x, m, _ = self.som(x, self.observed(batch.pillar_coords, rows, x) if self.som.measured else None)
         own = x[ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
@@ -199,6 +201,11 @@ class World4V2X(nn.Module):
                 current = self.current_head(x_hat).float()
         return ModelOutput(maps, x_hat, m_hat, belief, f, self.composition.messages(batch, comm.messages), new_state,
                            denoise_loss, current=current)
+
+    def observed(self, coords: torch.Tensor, rows: int, x: torch.Tensor) -> torch.Tensor:
+        """``model.som.measured``: each agent's measured observability O_j on its feature map."""
+        return measured_observability(coords, rows, (self.encoder.ny, self.encoder.nx), x.shape[-2:],
+                                      self.measured_dilation)
 
     def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),
