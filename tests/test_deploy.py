@@ -154,36 +154,32 @@ def test_a_model_without_memory_exports_and_streams(tiny_data, tmp_path):
         _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
 
 
-def test_the_ego_graph_feeds_back_the_fused_map_where_the_model_does(tiny_data, tmp_path):
-    """``model.tce.feedback: fused``: the graph's memory output is X^, streamed like PyTorch."""
-    torch.manual_seed(4)
-    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.cdr.inference_noise=false", "model.tce.feedback=fused"])
+def _exports_and_streams_like_pytorch(tiny_data, tmp_path, name, overrides, seed, frames=3):
+    """A tiny model with ``overrides`` (random weights), exported and streamed by ONNX Runtime
+    for ``frames`` frames: the same detections as PyTorch, frame by frame."""
+    torch.manual_seed(seed)
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.cdr.inference_noise=false", *overrides])
     model = build_model(cfg)
     _random_stats(model)
-    ck = save_checkpoint(tmp_path / "fused.pt", model=model, cfg=cfg)
-    export_onnx(ck, tmp_path / "fused.onnx")
+    ck = save_checkpoint(tmp_path / f"{name}.pt", model=model, cfg=cfg)
+    export_onnx(ck, tmp_path / f"{name}.onnx")
     model, cfg, _ = load_trained(ck, FP32, device="cpu")
-    ort = OnnxRuntimeModel(model, cfg, tmp_path / "fused.onnx")
+    ort = OnnxRuntimeModel(model, cfg, tmp_path / f"{name}.onnx")
     ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
-    for i in range(4):
+    for i in range(frames):
         batch = collate([ds[i]])
         _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
+
+
+def test_the_ego_graph_feeds_back_the_fused_map_where_the_model_does(tiny_data, tmp_path):
+    """``model.tce.feedback: fused``: the graph's memory output is X^, streamed like PyTorch."""
+    _exports_and_streams_like_pytorch(tiny_data, tmp_path, "fused", ["model.tce.feedback=fused"], seed=4, frames=4)
 
 
 def test_the_agent_graph_sends_the_measured_observability_where_the_model_does(tiny_data, tmp_path):
-    """``model.som.measured``: the agent graph's mask is M * O from its own pillars, streamed like PyTorch."""
-    torch.manual_seed(5)
-    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.cdr.inference_noise=false", "model.som.measured=true"])
-    model = build_model(cfg)
-    _random_stats(model)
-    ck = save_checkpoint(tmp_path / "measured.pt", model=model, cfg=cfg)
-    export_onnx(ck, tmp_path / "measured.onnx")
-    model, cfg, _ = load_trained(ck, FP32, device="cpu")
-    ort = OnnxRuntimeModel(model, cfg, tmp_path / "measured.onnx")
-    ds = StreamDataset(CoopDataset(cfg.data, cfg.wild, "test", root=tiny_data), cfg, cfg.wild)
-    for i in range(3):
-        batch = collate([ds[i]])
-        _assert_same_detections(model.decode(model.step(batch))[0], ort.decode(ort.step(batch))[0], f"frame {i}")
+    """``model.som.measured``: the agent graph's mask is M * O from its own pillars (and threshold
+    0 still sends every cell, those the measured mask zeroes too), streamed like PyTorch."""
+    _exports_and_streams_like_pytorch(tiny_data, tmp_path, "measured", ["model.som.measured=true"], seed=5)
 
 
 def test_eval_backend_onnxruntime_gives_the_same_ap(tiny_model, tiny_data, tmp_path, capsys):

@@ -117,6 +117,8 @@ def test_measured_som_mask_is_zero_where_no_pillar(tiny_cfg, clip_steps):
     torch.testing.assert_close(m.x_hat, a.x_hat)  # the features stay X * M
     with pytest.raises(ConfigError, match="model.som.measured_dilation"):
         load_config("tiny", ["model.som.measured_dilation=-1"])
+    with pytest.raises(ConfigError, match="model.som.measured needs model.som.enabled"):
+        load_config("tiny", ["model.som.measured=true", "model.som.enabled=false"])
 
 
 def test_shapes_and_determinism(tiny_cfg, clip_steps):

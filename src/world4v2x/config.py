@@ -374,6 +374,9 @@ class Config:
         if len(d.lidar_range) != 6 or len(d.eval_range) != 6 or len(d.voxel_size) != 3:
             raise ConfigError(f"{where}: data.lidar_range/eval_range need 6 numbers, voxel_size 3")
         self._check_numbers(where)
+        if self.model.som.measured and not self.model.som.enabled:
+            raise ConfigError(f"{where}: model.som.measured needs model.som.enabled: true (without SOM there is "
+                              "no mask to multiply by the measured observability)")
         for i in range(3):
             if d.lidar_range[i + 3] <= d.lidar_range[i]:
                 raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")
