@@ -347,3 +347,39 @@ def test_make_figures_compacts_the_occlusion_animation(tmp_path):
         colours = np.array([c for _, c in im.convert("RGB").getcolors(10000)])
     for c in ((0, 160, 0), (200, 0, 0), (255, 255, 255)):
         assert np.abs(colours - c).max(axis=1).min() <= 12, c
+
+
+def test_memory_probe_reads_the_maps_at_each_vehicle_by_class_age_and_motion(tiny_data, tmp_path):
+    """scripts/memory_probe.py: the four maps at every in-range vehicle's cell, grouped by class,
+    motion and occlusion age, and at empty ground; a model without memory is refused by name."""
+    import importlib.util
+    from pathlib import Path
+
+    import torch
+
+    from world4v2x.config import load_config
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.models import build_model
+
+    spec = importlib.util.spec_from_file_location("memory_probe", Path(__file__).parents[1] / "scripts" / "memory_probe.py")
+    mp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mp)
+    torch.manual_seed(0)
+    cfg = load_config("tiny", [f"data.root={tiny_data}", "model.som.measured=true"])
+    ck = save_checkpoint(tmp_path / "w.pt", model=build_model(cfg), cfg=cfg)
+    res = mp.probe(ck, tiny_data, "test", scenarios=["0"])
+    assert res["empty ground"]["n"] > 0 and any(k.startswith("visible ") for k in res)
+    for k, v in res.items():
+        assert v["n"] > 0 and 0 <= v["heat"] <= 1 and 0 <= v["M^"] <= 1 and v["|h|"] >= 0, k
+        assert ("recall@0.5" in v) == (k != "empty ground") and 0 <= v.get("recall@0.5", 0) <= 1, k
+    # the cell of (x, y): x along the columns, y along the rows, from the grid's lower corner;
+    # the heatmap is the best of the 3 x 3 cells around it
+    maps = {k: np.zeros((4, 8)) for k in mp.MAPS}
+    maps["M^"][1, 6] = 0.5
+    maps["heat"][2, 5] = 0.9
+    assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 5.0, -1.5) == [0.9, 0.0, 0.0, 0.5]
+    assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 8.5, 0.0) is None
+    m3 = load_config("tiny", [f"data.root={tiny_data}", "model.tce.enabled=false", "model.cdr.enabled=false"])
+    ck3 = save_checkpoint(tmp_path / "m3.pt", model=build_model(m3), cfg=m3)
+    with pytest.raises(ValueError, match="without memory"):
+        mp.probe(ck3, tiny_data, "test", scenarios=["0"])

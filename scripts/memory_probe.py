@@ -1,0 +1,132 @@
+"""Where the memory of a hidden car goes, on simulated data: per vehicle-frame, the model's maps at
+the vehicle's centre cell, by visibility class, occlusion age and motion.
+
+Each scenario is streamed as evaluation streams it (memory reset at its start, carried frame to
+frame). At the BEV cell of every in-range vehicle (``data.gt: all``: its class and its ``gt_age``,
+frames since a member agent last hit it) it reads the heatmap score (the best of the 3 x 3 cells
+around it), |h| (the belief, mean over channels), |H| (the top ConvGRU state) and M^ (the
+observability that mixes CDR's two predictions, eq. 7); the same at 20 random cells per frame at
+least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
+Beside the medians, each vehicle group's recall@0.5: the share of its vehicles matched at IoU 0.5
+by the boxes evaluation reports (the checkpoint's post-processing, its evidence gate included;
+the greedy matching of the AP). Prints the table; ``--json`` writes it.
+
+    python scripts/memory_probe.py checkpoints/urban/world4v2x.pt --data data/urban [--split test]
+        [--scenarios NAME ...] [--setting async] [--json FILE] [key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from world4v2x.data import CoopDataset, StreamDataset, collate
+from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, DatasetError, age_bin_index, age_bin_label, load_world_state
+from world4v2x.engine.evaluate import wild_for
+from world4v2x.engine.inference import boxes_from_output, load_trained
+from world4v2x.eval.ap import match_frame
+from world4v2x.eval.evidence import EvidenceGate
+
+MAPS = ("heat", "|h|", "|H|", "M^")
+
+
+def cell_values(maps: dict, lidar_range, x: float, y: float) -> list | None:
+    """The four maps at the BEV cell of (x, y) (ego frame), None outside the grid."""
+    h, w = maps["M^"].shape
+    ix = int(np.floor((x - lidar_range[0]) / (lidar_range[3] - lidar_range[0]) * w))
+    iy = int(np.floor((y - lidar_range[1]) / (lidar_range[4] - lidar_range[1]) * h))
+    if not (0 <= ix < w and 0 <= iy < h):
+        return None
+    heat = maps["heat"][max(0, iy - 1):iy + 2, max(0, ix - 1):ix + 2].max()
+    return [float(heat)] + [float(maps[k][iy, ix]) for k in MAPS[1:]]
+
+
+def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = "async", overrides=()) -> dict:
+    """{group: {"n": count, map: median, "recall@0.5": share}} over the scenarios (all of the
+    split when None); ``overrides``: what ``eval`` accepts on a checkpoint (post.*, ...)."""
+    model, cfg, _ = load_trained(checkpoint, ["data.gt=all", *overrides], str(data))
+    if model.tce is None:
+        raise ValueError(f"{checkpoint}: a model without memory (no TCE) has no belief to probe")
+    wild = wild_for(cfg, setting)
+    base = CoopDataset(cfg.data, wild, split)
+    vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
+    r = cfg.data.lidar_range
+    groups: dict[str, list] = {}
+    model.eval()
+    for scn in [base.find_scenario(s) for s in scenarios] if scenarios else base.scenarios:
+        world = load_world_state(scn)
+        if world is None:
+            raise DatasetError(f"{scn.path}: no world_state.json (real OPV2V / V2XSet data): nothing to probe")
+        stream = StreamDataset(base, cfg, wild, scenario=scn.name)
+        model.reset()
+        gate = EvidenceGate(cfg)
+        with torch.no_grad():
+            for i in range(len(stream)):
+                fin = stream[i]
+                batch = collate([fin]).to(next(model.parameters()).device)
+                out = model.step(batch)
+                (boxes, scores), = boxes_from_output(out, model, cfg, gate, batch)
+                _, _, gt_of = match_frame(boxes, scores, fin.gt_boxes, (0.5,), return_gt=True)
+                found = set(gt_of[0][gt_of[0] >= 0].tolist())
+                maps = {"heat": torch.sigmoid(out.maps["heatmap"][0, 0]), "|h|": out.belief[0].abs().mean(0),
+                        "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0]}
+                maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
+                now = world["frames"][scn.stems[fin.frame]]
+                bins = age_bin_index(fin.gt_age)
+                for j, (box, gid, c, k) in enumerate(zip(fin.gt_boxes, fin.gt_ids, fin.gt_class, bins)):
+                    if c not in (vis, occ):
+                        continue
+                    v = cell_values(maps, r, box[0], box[1])
+                    if v is None:
+                        continue
+                    motion = "parked" if float(now[str(int(gid))]["speed"]) < 1.0 else "moving"
+                    name = f"visible {motion}" if c == vis else f"occluded_recent {motion} {age_bin_label(*AGE_BINS[k])}"
+                    groups.setdefault(name, []).append(v + [float(j in found)])
+                rng = np.random.default_rng(fin.seed)
+                for _ in range(20):
+                    x, y = rng.uniform(r[0], r[3]), rng.uniform(r[1], r[4])
+                    if len(fin.gt_boxes) and np.hypot(fin.gt_boxes[:, 0] - x, fin.gt_boxes[:, 1] - y).min() < 5.0:
+                        continue
+                    v = cell_values(maps, r, x, y)
+                    if v is not None:
+                        groups.setdefault("empty ground", []).append(v)
+    out = {}
+    def order(name):  # empty ground, the visible, then the hidden by motion and age
+        bin_of = {age_bin_label(*b): i for i, b in enumerate(AGE_BINS)}
+        return (name.startswith("occluded"), name.startswith("visible"), name.split(" ")[1] if " " in name else "",
+                bin_of.get(name.split(" ")[-1], -1))
+
+    for k, v in sorted(groups.items(), key=lambda kv: order(kv[0])):
+        v = np.asarray(v)
+        out[k] = {"n": len(v), **dict(zip(MAPS, np.median(v[:, :4], axis=0).round(4).tolist()))}
+        if v.shape[1] > 4:
+            out[k]["recall@0.5"] = round(float(v[:, 4].mean()), 4)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--scenarios", nargs="*")
+    ap.add_argument("--setting", default="async", choices=["sync", "async"])
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("overrides", nargs="*", help="key=value, as eval takes them (post.evidence_frames=20)")
+    a = ap.parse_args(argv)
+    res = probe(a.checkpoint, a.data, a.split, a.scenarios, a.setting, a.overrides)
+    print(f"{'group (medians at the centre cell)':40s} {'n':>5s} " + " ".join(f"{k:>6s}" for k in MAPS) + "  recall@0.5")
+    for k, v in res.items():
+        rec = f"  {100 * v['recall@0.5']:9.1f} %" if "recall@0.5" in v else ""
+        print(f"{k:40s} {v['n']:5d} " + " ".join(f"{v[m]:6.3f}" for m in MAPS) + rec)
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
