@@ -64,7 +64,7 @@ class AgentGraph(nn.Module):
         rows = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)  # (P, 3): row 0, iy, ix
         feats = enc.vfe.forward_dense(pillars, counts, rows)
         x = enc.backbone(scatter_to_bev(feats, rows, 1, enc.nx, enc.ny)).float()
-        x, m, _ = self.model.som(x, self.model.observed(rows, 1, x) if self.model.som.measured else None)
+        x, m, _ = self.model.apply_som(x, rows, 1)
         # DenseComm's selection: everything at threshold 0 (also the cells a measured mask zeroes)
         keep = torch.where(send_threshold > 0, (m > send_threshold).to(x.dtype), torch.ones_like(m))
         return x * keep, m * keep

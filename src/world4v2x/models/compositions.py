@@ -108,7 +108,7 @@ class Late(Single):
         rows = int(batch.record_len.sum())
         x = model.encoder(batch.pillars, batch.pillar_counts, batch.pillar_coords, rows,
                           channels_last=use_channels_last(model.channels_last, model.precision, batch.pillars.device)).float()
-        x, m, _ = model.som(x, model.observed(batch.pillar_coords, rows, x) if model.som.measured else None)
+        x, m, _ = model.apply_som(x, batch.pillar_coords, rows)
         maps = {k: v.float() for k, v in model.head(x).items()}
         dets = model.head.decode(maps, model.grid)
         starts = ego_rows(batch).tolist()

@@ -172,7 +172,7 @@ class World4V2X(nn.Module):
                 state = self._prepare_state(state, batch, x)
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
         with self.timer("som"):
-            x, m, _ = self.som(x, self.observed(batch.pillar_coords, rows, x) if self.som.measured else None)
+            x, m, _ = self.apply_som(x, batch.pillar_coords, rows)
         own = x[ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
@@ -206,6 +206,11 @@ class World4V2X(nn.Module):
         """``model.som.measured``: each agent's measured observability O_j on its feature map."""
         return measured_observability(coords, rows, (self.encoder.ny, self.encoder.nx), x.shape[-2:],
                                       self.measured_dilation)
+
+    def apply_som(self, x: torch.Tensor, coords: torch.Tensor, rows: int):
+        """SOM on the (rows, D, H, W) maps, given the rows' pillars ``coords`` (P, 3) for the
+        measured observability where ``model.som.measured`` asks for it: (X * M, M, C)."""
+        return self.som(x, self.observed(coords, rows, x) if self.som.measured else None)
 
     def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),
