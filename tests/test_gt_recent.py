@@ -254,3 +254,36 @@ def test_the_longest_disappearance_is_found_and_animated_with_the_maps(urban, tm
     assert occ["scenario"] == where["scenario"] and Path(occ["file"]).stat().st_size > 5000
     # drawn from 10 frames before the vehicle disappears, capped at 3 frames here
     assert occ["drawn"] == [max(0, first - 10), max(0, first - 10) + 3]
+
+
+def test_gt_within_memory_makes_what_the_clips_memory_never_saw_dont_care(urban):
+    """``train.gt_within_memory``: in a training clip, an occluded_recent vehicle last hit before
+    the first frame the model's memory took in (the burn-in's first frame, or frame 0) becomes a
+    don't-care box; the rest of the ground truth is untouched. A model without memory keeps only
+    what the current frame shows."""
+    from world4v2x.config import ConfigError
+    from world4v2x.data import ClipDataset
+
+    over = [f"data.root={urban}", "data.gt=recent", "data.clip_stride=1", "data.clip_length=2", "train.burn_in_frames=2"]
+    plain_cfg = load_config("urban", over)
+    cfg = load_config("urban", over + ["train.gt_within_memory=true"])
+    base = CoopDataset(cfg.data, cfg.wild, "test", root=urban)
+    plain = ClipDataset(base, plain_cfg, burn_in=2)
+    within, blind = ClipDataset(base, cfg, burn_in=2), ClipDataset(base, cfg, burn_in=0, memory=False)
+    occ = GT_CLASSES.index("occluded_recent")
+    moved = kept_old = 0
+    for i, (scn, start) in enumerate(plain.items):
+        first = max(start - 2, 0)
+        for a, b in zip(plain[i], within[i]):
+            t = a.frame
+            late = a.gt_age > t - first
+            assert not (late & (a.gt_class != occ)).any()  # only occluded_recent vehicles can be late
+            np.testing.assert_array_equal(b.gt_boxes, a.gt_boxes[~late])
+            np.testing.assert_array_equal(b.dc_boxes, np.concatenate([a.dc_boxes.reshape(-1, 7), a.gt_boxes[late]]))
+            moved += int(late.sum())
+            kept_old += int(((a.gt_class == occ) & ~late).sum())
+        last = blind[i][-1]
+        assert not (last.gt_class == occ).any()  # frame-wise: nothing occluded stays a target
+    assert moved > 0 and kept_old > 0  # the fixture has both kinds, so the rule is exercised
+    with pytest.raises(ConfigError, match="gt_within_memory"):
+        load_config("tiny", [f"data.root={urban}", "train.gt_within_memory=true"])

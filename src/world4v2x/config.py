@@ -317,6 +317,13 @@ class TrainConfig:
     # fewer, the memory then starts empty at frame 0 as in the test stream); models without a
     # memory skip them. 0: every clip starts from an empty memory
     burn_in_frames: int = 0
+    # with data.gt = "recent": a ground-truth vehicle the training clip's model cannot know of (last
+    # hit by a member agent before the first frame its memory took in: the burn-in's first frame,
+    # frame 0 of the scenario, the clip's first frame without a burn-in, the current frame for a
+    # model without a memory) is don't-care in the loss instead of a positive. Without it, a car
+    # out of sight for 15 frames is a target after 6 frames of memory, which only a guess can hit.
+    # Evaluation is unchanged (its memory spans the whole scenario)
+    gt_within_memory: bool = False
     # streaming training (the memory carried from one step to the next): each of the batch's clips
     # is a lane that walks through its scenario clip after clip (L consecutive frames, the next
     # clip starting where the last ended; data.clip_stride is not used), one CAV ego per pass, and
@@ -430,6 +437,9 @@ class Config:
         if self.train.carry_memory and self.train.burn_in_frames > 0:
             raise ConfigError(f"{where}: train.carry_memory carries the memory from clip to clip, which replaces the "
                               f"burn-in; set train.burn_in_frames=0 (got {self.train.burn_in_frames})")
+        if self.train.gt_within_memory and d.gt != "recent":
+            raise ConfigError(f"{where}: train.gt_within_memory turns the occluded_recent vehicles a clip's memory has not "
+                              f"seen into don't-care; it needs data.gt=recent, got data.gt={d.gt}")
         if self.post.evidence_memory and self.post.evidence_frames <= 0:
             raise ConfigError(f"{where}: post.evidence_memory clears the memory where the evidence gate finds nothing; "
                               f"it needs post.evidence_frames > 0, got {self.post.evidence_frames}")

@@ -184,17 +184,37 @@ def collate_clips(clips: list[list[FrameInput]]) -> list[CoopBatch]:
     return [collate([c[k] for c in clips]) for k in range(length)]
 
 
+def beyond_memory_dont_care(sample: Sample, frames: int) -> Sample:
+    """``train.gt_within_memory``: the ground-truth vehicles last hit by a member agent more than
+    ``frames`` frames ago (before the first frame the model's memory took in) become don't-care
+    boxes; the sample is changed in place and returned. Needs ``data.gt: recent`` (``gt_age``)."""
+    if sample.gt_age is None or sample.dc_boxes is None:
+        raise ValueError(f"{sample.scenario} frame {sample.frame}: train.gt_within_memory needs data.gt=recent "
+                         "(the occlusion age of every ground-truth box)")
+    late = sample.gt_age > frames
+    if late.any():
+        sample.dc_boxes = np.concatenate([sample.dc_boxes.reshape(-1, 7), sample.gt_boxes[late].reshape(-1, 7)])
+        keep = ~late
+        sample.gt_boxes, sample.gt_ids = sample.gt_boxes[keep], sample.gt_ids[keep]
+        sample.gt_class, sample.gt_age = sample.gt_class[keep], sample.gt_age[keep]
+    return sample
+
+
 class ClipDataset(torch.utils.data.Dataset):
     """Training clips of L consecutive frames of one scenario with one random CAV ego, each
     preceded by ``burn_in`` frames (B + L frames per item)."""
 
-    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, burn_in: int = 0):
+    def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, burn_in: int = 0,
+                 memory: bool = True):
         self.base = base
         self.cfg = cfg
         self.wild = wild or base.wild
         # the caller that knows the model decides (``engine.train.burn_in_frames``: 0 without a
         # memory), so a frame-wise model is never handed burn-in frames to train on as clip frames
         self.burn_in = int(burn_in)
+        # whether the model carries anything from frame to frame (``train.gt_within_memory``: what
+        # a frame-wise model can know of is the current frame alone)
+        self.memory = bool(memory)
         self.items = base.clips(cfg.data.clip_length, cfg.data.clip_stride)
         self.epoch = 0
         if not self.items:
@@ -216,11 +236,14 @@ class ClipDataset(torch.utils.data.Dataset):
         out = []
         # B burn-in frames, then the clip's L: frames before the scenario start are frame 0 again,
         # each a scenario start (so the memory entering frame 0 is empty, as in the test stream)
+        first = max(start - burn, 0)  # the first frame the clip's memory takes in
         for k in range(start - burn, start + self.cfg.data.clip_length):
             t = max(k, 0)
             s = self.base.sample(scn, t, ego, self.wild)
             # without a burn-in the memory starts empty at every clip; with one, only at frame 0
             s.scenario_start = (t == 0) if burn else (t == start)
+            if self.cfg.train.gt_within_memory:
+                s = beyond_memory_dont_care(s, t - first if self.memory else 0)
             out.append(prepare_frame(s, self.cfg, g))
         return out
 

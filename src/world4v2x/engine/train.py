@@ -238,8 +238,9 @@ def train(cfg: Config, out_dir, resume: str | None = None, progress: bool = True
     burn = burn_in_frames(cfg, model)
     stream = carries_memory(cfg, model)
     two = cfg.train.async_finetune_fraction > 0
-    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if two else cfg.wild, burn_in=burn)
-    async_clips = ClipDataset(base, cfg, wild_for(cfg, "async"), burn_in=burn) if two else None
+    mem = bool(getattr(model, "stateful", False))
+    sync_clips = ClipDataset(base, cfg, wild_for(cfg, "sync") if two else cfg.wild, burn_in=burn, memory=mem)
+    async_clips = ClipDataset(base, cfg, wild_for(cfg, "async"), burn_in=burn, memory=mem) if two else None
     global_batch = cfg.train.batch_size * world
     # an epoch is the random clips' count in either order, so epochs mean the same steps
     per_epoch = max(1, len(sync_clips) // global_batch)
