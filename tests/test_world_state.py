@@ -149,6 +149,31 @@ def test_sweep_reproduces_the_async_evaluation_at_its_default_level(tiny_data, t
     assert (tmp_path / "s.png").stat().st_size > 5000
 
 
+def test_sweep_saves_each_points_predictions_for_compare(tiny_data, tmp_path):
+    """``sweep --save-predictions``: every point is an evaluation folder that ``compare`` reads, with
+    the point's AP; a second run into the folder is refused, and two curves of one name too."""
+    from world4v2x.cli import main
+    from world4v2x.engine.checkpoint import save_checkpoint
+    from world4v2x.engine.evaluate import ResultsExistError, read_results
+    from world4v2x.engine.sweep import run_sweep_cli
+    from world4v2x.models import build_model
+
+    cfg = _cfg(tiny_data, "post.score_threshold=0.0")
+    ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg, step=1)
+    out = tmp_path / "sw"
+    res = run_sweep_cli([str(ck)], tiny_data, "loss", out=out, progress=False, max_frames=6, save_predictions=True)
+    for p in res["m"]:
+        again = read_results(out / f"m_loss{p['level']:g}")["async"]
+        assert again["ap"] == p["ap"] and again["setting"]["message_loss"] == p["level"]
+    assert main(["-q", "compare", str(out / "m_loss0"), str(out / "m_loss0.5")]) == 0
+    with pytest.raises(ResultsExistError):
+        run_sweep_cli([str(ck)], tiny_data, "loss", out=out, progress=False, max_frames=6, save_predictions=True)
+    (tmp_path / "b").mkdir()
+    twin = save_checkpoint(tmp_path / "b" / "m.pt", model=build_model(cfg), cfg=cfg, step=1)
+    with pytest.raises(ValueError, match="two checkpoints are named 'm'"):
+        run_sweep_cli([str(ck), str(twin)], tiny_data, "loss", out=tmp_path / "sw2", progress=False, max_frames=6)
+
+
 def test_kept_runs_serve_visibility_sweeps_and_bandwidth_exactly(tiny_data, tmp_path):
     """The main job's reuse: the async run relabelled against every vehicle, and served (whole or
     its first frames) to the sweeps' default level and the bandwidth curve's own level, gives what

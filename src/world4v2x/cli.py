@@ -200,7 +200,7 @@ def _cmd_sweep(a) -> int:
     from .engine.sweep import run_sweep_cli
 
     run_sweep_cli(a.checkpoints, a.data, a.kind, a.split, a.out, a.overrides, progress=not a.quiet, max_frames=a.max_frames,
-                  force=a.force)
+                  force=a.force, save_predictions=a.save_predictions)
     return 0
 
 
@@ -441,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--override", dest="overrides", action="append", default=[],
                    help="key=value for every checkpoint (e.g. data.gt=all); repeatable")
     s.add_argument("--force", action="store_true", help="replace the results an --out folder already holds")
+    s.add_argument("--save-predictions", action="store_true", help="every point's boxes in OUT/<name>_<kind><level>/, "
+                   "an evaluation folder for compare (paired intervals between two models' points)")
     s.set_defaults(fn=_cmd_sweep)
 
     s = sub.add_parser("compare", help="AP difference of two results.json with a 95 %% paired bootstrap interval over scenarios")

@@ -359,10 +359,7 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
     that already holds results is refused unless ``force``. ``backend`` "onnxruntime" streams the
     exported graphs (``onnx_dir``, else beside the checkpoint, else exported on the fly; ``int8``:
     the quantised agent graph) instead of the PyTorch model."""
-    from ..config import config_to_dict
-    from ..data.dataset import index_split
     from ..eval import ap_table, method_table, opencood_eval, visibility_table
-    from ..eval.predictions import save_predictions as write_predictions
     from .inference import load_trained
     from .report import VisCollector, extras_line
 
@@ -389,9 +386,7 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
         for name, order in zip(_opencood_names(i, setting), ("local", "global")):
             _write_yaml(oc[order], out / name)
         if save_predictions:
-            stems = {s.name: s.stems for s in index_split(cfg.data.root, split)}
-            context = {"results": run_context(run, cfg, wild, split, desc), "config": config_to_dict(cfg)}
-            write_predictions(run, out / "predictions", setting, context, stems)
+            save_run_predictions(run, cfg, wild, split, desc, out, setting)
         if vis is not None:
             vis.save(out, f"{cfg.name}_{setting}")
     write_json(all_res, out / "results.json")
@@ -407,6 +402,18 @@ def evaluate_checkpoint(path, data, split="test", settings=("sync", "async"), ov
     print("\n".join(md))  # the command's own output: the table
     log.info("wrote %s", out / "results.json")
     return all_res
+
+
+def save_run_predictions(run: dict, cfg: Config, wild: WildConfig, split: str, desc: dict, out, setting: str) -> None:
+    """A streamed run's boxes under ``out/predictions/<setting>/`` with what results.json would say
+    of it (``eval --save-predictions``; ``compare`` and ``table`` read the folder)."""
+    from ..config import config_to_dict
+    from ..data.dataset import index_split
+    from ..eval.predictions import save_predictions
+
+    stems = {s.name: s.stems for s in index_split(cfg.data.root, split)}
+    context = {"results": run_context(run, cfg, wild, split, desc), "config": config_to_dict(cfg)}
+    save_predictions(run, Path(out) / "predictions", setting, context, stems)
 
 
 def _opencood_names(i: int, setting: str) -> tuple[str, str]:

@@ -16,7 +16,7 @@ import dataclasses
 import logging
 from pathlib import Path
 
-from .evaluate import StreamCache, cached_stream, describe_model, refuse_existing, results_dict, write_json
+from .evaluate import StreamCache, cached_stream, describe_model, refuse_existing, results_dict, save_run_predictions, write_json
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +39,20 @@ def wild_at(wild, kind: str, level: float):
     raise ValueError(f"unknown sweep '{kind}' (choose from {', '.join(SWEEPS)})")
 
 
+def point_folder(out, name: str, kind: str, level: float) -> Path:
+    """Where ``sweep --save-predictions`` puts one point's predictions: ``OUT/<name>_<kind><level>/``,
+    an evaluation folder that ``world4v2x compare`` reads (``predictions/async/``)."""
+    return Path(out) / f"{name}_{kind}{level:g}"
+
+
 def sweep(models: dict, data, kind: str, split: str = "test", levels=None, progress: bool = True,
-          max_frames: int = 0, cache: StreamCache | None = None) -> dict:
+          max_frames: int = 0, cache: StreamCache | None = None, save_to=None) -> dict:
     """``models``: name -> (model, cfg, source). Returns {name: [{"level", "ap", "num_gt", ...}]}.
 
     ``cache``: runs kept by the caller (``StreamCache``); a level whose setting is one already
-    streamed (the default level is the async evaluation) is served from it."""
+    streamed (the default level is the async evaluation) is served from it. ``save_to``: a folder
+    where every point's boxes are saved as ``eval --save-predictions`` saves them
+    (``point_folder``), so two models' points can be compared with paired intervals."""
     levels = tuple(levels) if levels else SWEEPS[kind][0]
     out = {}
     for name, (model, cfg, src) in models.items():
@@ -53,6 +61,9 @@ def sweep(models: dict, data, kind: str, split: str = "test", levels=None, progr
             w = wild_at(cfg.wild, kind, lvl)
             run = cached_stream(cache, src, model, cfg, split, w, root=data, max_frames=max_frames, progress=progress)
             r = results_dict(run, cfg, w, split, describe_model(model, cfg, src))
+            if save_to is not None:
+                save_run_predictions(run, cfg, w, split, describe_model(model, cfg, src), point_folder(save_to, name, kind, lvl),
+                                     "async")
             pts.append({"level": float(lvl), "ap": r["ap"], "num_gt": r["num_gt"], "delay_frames": w.delay_frames,
                         "flip_rate": r["stability"]["flip_rate"]})
             log.info("%s %s=%g: AP@0.7 %.2f", name, kind, lvl, 100 * r["ap"]["0.7"]["global"])
@@ -95,17 +106,22 @@ def plot_sweep(res: dict, kind: str, path) -> None:
 
 
 def run_sweep_cli(checkpoints: list, data, kind: str, split: str = "test", out=None, overrides=None,
-                  progress: bool = True, max_frames: int = 0, force: bool = False) -> dict:
+                  progress: bool = True, max_frames: int = 0, force: bool = False, save_predictions: bool = False) -> dict:
     from .inference import load_trained
 
     out = Path(out or f"runs/sweep_{kind}")
-    refuse_existing(out, [f"sweep_{kind}.{ext}" for ext in ("json", "md", "png")], force, "this sweep")
     models = {}
     for ck in checkpoints:
         model, cfg, c = load_trained(ck, overrides, data)
         name = Path(ck).stem if Path(ck).is_file() else Path(ck).name
+        if name in models:
+            raise ValueError(f"two checkpoints are named '{name}' ({models[name][2]} and {c['path']}): a sweep names "
+                             "its curves by the file (or run folder) name; copy one under another name")
         models[name] = (model, cfg, c["path"])
-    res = sweep(models, data, kind, split, progress=progress, max_frames=max_frames)
+    points = [point_folder(out, n, kind, lvl).name for n in models for lvl in SWEEPS[kind][0]] if save_predictions else []
+    refuse_existing(out, [f"sweep_{kind}.{ext}" for ext in ("json", "md", "png")] + points, force, "this sweep")
+    res = sweep(models, data, kind, split, progress=progress, max_frames=max_frames,
+                save_to=out if save_predictions else None)
     out.mkdir(parents=True, exist_ok=True)
     write_json({"kind": kind, "levels": SWEEPS[kind][0], "split": split, "results": res}, out / f"sweep_{kind}.json")
     table = sweep_table(res, kind)
