@@ -3,10 +3,12 @@ the vehicle's centre cell, by visibility class, occlusion age and motion.
 
 Each scenario is streamed as evaluation streams it (memory reset at its start, carried frame to
 frame). At the BEV cell of every in-range vehicle (``data.gt: all``: its class and its ``gt_age``,
-frames since a member agent last hit it) it reads the heatmap score (the best of the 3 x 3 cells
-around it), |h| (the belief, mean over channels), |H| (the top ConvGRU state) and M^ (the
-observability that mixes CDR's two predictions, eq. 7); the same at 20 random cells per frame at
-least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
+frames since a member agent last hit it) it reads, in the order the frame computes them: |X^|
+(the fused current map, mean over channels), |h| (the belief), g (Phi's gate: the share of h taken
+from the history-consistent branch rather than from X^), |H| (the top ConvGRU state), M^ (the
+observability that mixes CDR's two predictions, eq. 7), |F| (the refined map the head sees, fed to
+the next frame's Phi unless ``model.tce.feedback`` feeds X^) and the heatmap score (the best of the 3 x 3 cells around the cell); the
+same at 20 random cells per frame at least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
 Beside the medians, each vehicle group's recall@0.5: the share of its vehicles matched at IoU 0.5
 by the boxes evaluation reports (the checkpoint's post-processing, its evidence gate included;
 the greedy matching of the AP). Prints the table; ``--json`` writes it.
@@ -31,11 +33,11 @@ from world4v2x.engine.inference import boxes_from_output, load_trained
 from world4v2x.eval.ap import match_frame
 from world4v2x.eval.evidence import EvidenceGate
 
-MAPS = ("heat", "|h|", "|H|", "M^")
+MAPS = ("heat", "|X^|", "|h|", "g", "|H|", "M^", "|F|")
 
 
 def cell_values(maps: dict, lidar_range, x: float, y: float) -> list | None:
-    """The four maps at the BEV cell of (x, y) (ego frame), None outside the grid."""
+    """The ``MAPS`` at the BEV cell of (x, y) (ego frame), None outside the grid."""
     h, w = maps["M^"].shape
     ix = int(np.floor((x - lidar_range[0]) / (lidar_range[3] - lidar_range[0]) * w))
     iy = int(np.floor((y - lidar_range[1]) / (lidar_range[4] - lidar_range[1]) * h))
@@ -57,6 +59,8 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
     r = cfg.data.lidar_range
     groups: dict[str, list] = {}
     model.eval()
+    seen = {}  # Phi's gate of the frame, caught where the model computes it
+    hook = model.tce.phi.gate.register_forward_hook(lambda mod, inp, out: seen.__setitem__("g", torch.sigmoid(out)))
     for scn in [base.find_scenario(s) for s in scenarios] if scenarios else base.scenarios:
         world = load_world_state(scn)
         if world is None:
@@ -72,8 +76,10 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
                 (boxes, scores), = boxes_from_output(out, model, cfg, gate, batch)
                 _, _, gt_of = match_frame(boxes, scores, fin.gt_boxes, (0.5,), return_gt=True)
                 found = set(gt_of[0][gt_of[0] >= 0].tolist())
-                maps = {"heat": torch.sigmoid(out.maps["heatmap"][0, 0]), "|h|": out.belief[0].abs().mean(0),
-                        "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0]}
+                maps = {"heat": torch.sigmoid(out.maps["heatmap"][0, 0]), "|X^|": out.x_hat[0].abs().mean(0),
+                        "|h|": out.belief[0].abs().mean(0), "g": seen["g"][0].float().mean(0),
+                        "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0],
+                        "|F|": out.recon[0].abs().mean(0)}
                 maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
                 now = world["frames"][scn.stems[fin.frame]]
                 bins = age_bin_index(fin.gt_age)
@@ -94,7 +100,10 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
                     v = cell_values(maps, r, x, y)
                     if v is not None:
                         groups.setdefault("empty ground", []).append(v)
+    hook.remove()
     out = {}
+    nm = len(MAPS)
+
     def order(name):  # empty ground, the visible, then the hidden by motion and age
         bin_of = {age_bin_label(*b): i for i, b in enumerate(AGE_BINS)}
         return (name.startswith("occluded"), name.startswith("visible"), name.split(" ")[1] if " " in name else "",
@@ -102,9 +111,9 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
 
     for k, v in sorted(groups.items(), key=lambda kv: order(kv[0])):
         v = np.asarray(v)
-        out[k] = {"n": len(v), **dict(zip(MAPS, np.median(v[:, :4], axis=0).round(4).tolist()))}
-        if v.shape[1] > 4:
-            out[k]["recall@0.5"] = round(float(v[:, 4].mean()), 4)
+        out[k] = {"n": len(v), **dict(zip(MAPS, np.median(v[:, :nm], axis=0).round(4).tolist()))}
+        if v.shape[1] > nm:
+            out[k]["recall@0.5"] = round(float(v[:, nm].mean()), 4)
     return out
 
 

@@ -350,7 +350,7 @@ def test_make_figures_compacts_the_occlusion_animation(tmp_path):
 
 
 def test_memory_probe_reads_the_maps_at_each_vehicle_by_class_age_and_motion(tiny_data, tmp_path):
-    """scripts/memory_probe.py: the four maps at every in-range vehicle's cell, grouped by class,
+    """scripts/memory_probe.py: the maps at every in-range vehicle's cell, grouped by class,
     motion and occlusion age, and at empty ground; a model without memory is refused by name."""
     import importlib.util
     from pathlib import Path
@@ -370,16 +370,52 @@ def test_memory_probe_reads_the_maps_at_each_vehicle_by_class_age_and_motion(tin
     res = mp.probe(ck, tiny_data, "test", scenarios=["0"])
     assert res["empty ground"]["n"] > 0 and any(k.startswith("visible ") for k in res)
     for k, v in res.items():
-        assert v["n"] > 0 and 0 <= v["heat"] <= 1 and 0 <= v["M^"] <= 1 and v["|h|"] >= 0, k
+        assert v["n"] > 0 and 0 <= v["heat"] <= 1 and 0 <= v["M^"] <= 1 and 0 < v["g"] < 1, k
+        assert min(v["|h|"], v["|X^|"], v["|F|"], v["|H|"]) >= 0, k
         assert ("recall@0.5" in v) == (k != "empty ground") and 0 <= v.get("recall@0.5", 0) <= 1, k
     # the cell of (x, y): x along the columns, y along the rows, from the grid's lower corner;
     # the heatmap is the best of the 3 x 3 cells around it
     maps = {k: np.zeros((4, 8)) for k in mp.MAPS}
     maps["M^"][1, 6] = 0.5
     maps["heat"][2, 5] = 0.9
-    assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 5.0, -1.5) == [0.9, 0.0, 0.0, 0.5]
+    want = [0.9] + [0.5 if k == "M^" else 0.0 for k in mp.MAPS[1:]]
+    assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 5.0, -1.5) == want
     assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 8.5, 0.0) is None
     m3 = load_config("tiny", [f"data.root={tiny_data}", "model.tce.enabled=false", "model.cdr.enabled=false"])
     ck3 = save_checkpoint(tmp_path / "m3.pt", model=build_model(m3), cfg=m3)
     with pytest.raises(ValueError, match="without memory"):
         mp.probe(ck3, tiny_data, "test", scenarios=["0"])
+
+
+def test_coasting_holds_a_confirmed_track_at_its_predicted_place_in_the_world_frame():
+    """scripts/coast.py: a car detected in frames 0-3, missed in 4-6, found again in 7, the ego
+    driving 1 m per frame and the car 1.5 m: the coasted box of each missed frame lies where the car
+    is, its score decays per missed frame; a track seen once is not coasted; after --frames missed
+    frames a track is gone; the boxes of the input frames are untouched."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("coast", Path(__file__).parents[1] / "scripts" / "coast.py")
+    co = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(co)
+    frames = []
+    for t in range(8):
+        pose = np.eye(4)
+        pose[0, 3] = 1.0 * t  # ego LiDAR to world
+        car = [10.0 + 1.5 * t - t, 3.0, 0.0, 4.5, 1.9, 1.5, 0.0]  # ego frame: world x 10 + 1.5 t
+        boxes = [car] if t not in (4, 5, 6) else []
+        if t == 0:
+            boxes.append([-20.0, -5.0, 0.0, 4.5, 1.9, 1.5, 0.0])  # seen once
+        frames.append({"scenario": "s", "frame": t, "ego_pose": pose, "pred_boxes": np.array(boxes).reshape(-1, 7),
+                       "pred_scores": np.array([0.8, 0.6][:len(boxes)])})
+    out = co.coast_frames(frames, frames_kept=20, decay=0.9)
+    assert [f["coasted"] for f in out] == [0, 0, 0, 0, 1, 1, 1, 0]
+    for t in (4, 5, 6):
+        np.testing.assert_allclose(out[t]["pred_boxes"][-1][:2], [10.0 + 0.5 * t, 3.0], atol=1e-6)
+        assert out[t]["pred_scores"][-1] == pytest.approx(0.8 * 0.9 ** (t - 3))
+    assert len(frames[4]["pred_boxes"]) == 0  # the input is not changed
+    short = co.coast_frames(frames, frames_kept=2)
+    assert [f["coasted"] for f in short] == [0, 0, 0, 0, 1, 1, 0, 0]  # gone after 2 missed frames: not re-found either
+    assert len(short[7]["pred_boxes"]) == 1
+    with pytest.raises(ValueError, match="no ego_pose"):
+        co.coast_frames([{**frames[0], "ego_pose": None}])
