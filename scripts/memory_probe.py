@@ -4,11 +4,12 @@ the vehicle's centre cell, by visibility class, occlusion age and motion.
 Each scenario is streamed as evaluation streams it (memory reset at its start, carried frame to
 frame). At the BEV cell of every in-range vehicle (``data.gt: all``: its class and its ``gt_age``,
 frames since a member agent last hit it) it reads, in the order the frame computes them: |X^|
-(the fused current map, mean over channels), |h| (the belief), g (Phi's gate: the share of h taken
-from the history-consistent branch rather than from X^), |H| (the top ConvGRU state), M^ (the
-observability that mixes CDR's two predictions, eq. 7), |F| (the refined map the head sees, fed to
-the next frame's Phi unless ``model.tce.feedback`` feeds X^) and the heatmap score (the best of the 3 x 3 cells around the cell); the
-same at 20 random cells per frame at least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
+(the fused current map, mean over channels), |h| (the belief), g (Phi's gate, mean over channels:
+the share of h taken from the history-consistent branch rather than from X^), |H| (the top ConvGRU
+state), M^ (the observability that mixes CDR's two predictions, eq. 7), |F| (the refined map the
+head sees, fed to the next frame's Phi unless ``model.tce.feedback`` feeds X^) and the heatmap
+score (the best of the 3 x 3 cells around the cell); the same at 20 random cells per frame at
+least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
 Beside the medians, each vehicle group's recall@0.5: the share of its vehicles matched at IoU 0.5
 by the boxes evaluation reports (the checkpoint's post-processing, its evidence gate included;
 the greedy matching of the AP). Prints the table; ``--json`` writes it.
