@@ -27,12 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from world4v2x.data import CoopDataset, StreamDataset, collate
+from world4v2x.data import CoopDataset
 from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, DatasetError, age_bin_index, age_bin_label, load_world_state
-from world4v2x.engine.evaluate import wild_for
-from world4v2x.engine.inference import boxes_from_output, load_trained
+from world4v2x.engine.evaluate import run_stream, wild_for
+from world4v2x.engine.inference import load_trained
 from world4v2x.eval.ap import match_frame
-from world4v2x.eval.evidence import EvidenceGate
 
 MAPS = ("heat", "|X^|", "|h|", "g", "|H|", "M^", "|F|")
 
@@ -59,49 +58,47 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
     vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
     r = cfg.data.lidar_range
     groups: dict[str, list] = {}
-    model.eval()
     seen = {}  # Phi's gate of the frame, caught where the model computes it
-    hook = model.tce.phi.gate.register_forward_hook(lambda mod, inp, out: seen.__setitem__("g", torch.sigmoid(out)))
+    worlds = {}
     for scn in [base.find_scenario(s) for s in scenarios] if scenarios else base.scenarios:
-        world = load_world_state(scn)
-        if world is None:
+        worlds[scn.name] = (scn, load_world_state(scn))
+        if worlds[scn.name][1] is None:
             raise DatasetError(f"{scn.path}: no world_state.json (real OPV2V / V2XSet data): nothing to probe")
-        stream = StreamDataset(base, cfg, wild, scenario=scn.name)
-        model.reset()
-        gate = EvidenceGate(cfg)
-        with torch.no_grad():
-            for i in range(len(stream)):
-                fin = stream[i]
-                batch = collate([fin]).to(next(model.parameters()).device)
-                out = model.step(batch)
-                (boxes, scores), = boxes_from_output(out, model, cfg, gate, batch)
-                _, _, gt_of = match_frame(boxes, scores, fin.gt_boxes, (0.5,), return_gt=True)
-                found = set(gt_of[0][gt_of[0] >= 0].tolist())
-                maps = {"heat": torch.sigmoid(out.maps["heatmap"][0, 0]), "|X^|": out.x_hat[0].abs().mean(0),
-                        "|h|": out.belief[0].abs().mean(0), "g": seen["g"][0].float().mean(0),
-                        "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0],
-                        "|F|": out.recon[0].abs().mean(0)}
-                maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
-                now = world["frames"][scn.stems[fin.frame]]
-                bins = age_bin_index(fin.gt_age)
-                for j, (box, gid, c, k) in enumerate(zip(fin.gt_boxes, fin.gt_ids, fin.gt_class, bins)):
-                    if c not in (vis, occ):
-                        continue
-                    v = cell_values(maps, r, box[0], box[1])
-                    if v is None:
-                        continue
-                    motion = "parked" if float(now[str(int(gid))]["speed"]) < 1.0 else "moving"
-                    name = f"visible {motion}" if c == vis else f"occluded_recent {motion} {age_bin_label(*AGE_BINS[k])}"
-                    groups.setdefault(name, []).append(v + [float(j in found)])
-                rng = np.random.default_rng(fin.seed)
-                for _ in range(20):
-                    x, y = rng.uniform(r[0], r[3]), rng.uniform(r[1], r[4])
-                    if len(fin.gt_boxes) and np.hypot(fin.gt_boxes[:, 0] - x, fin.gt_boxes[:, 1] - y).min() < 5.0:
-                        continue
-                    v = cell_values(maps, r, x, y)
-                    if v is not None:
-                        groups.setdefault("empty ground", []).append(v)
-    hook.remove()
+
+    def read(fin, out, boxes, scores):  # run_stream's per-frame hook: the maps at every vehicle's cell
+        scn, world = worlds[fin.scenario]
+        _, _, gt_of = match_frame(boxes, scores, fin.gt_boxes, (0.5,), return_gt=True)
+        found = set(gt_of[0][gt_of[0] >= 0].tolist())
+        maps = {"heat": torch.sigmoid(out.maps["heatmap"][0, 0]), "|X^|": out.x_hat[0].abs().mean(0),
+                "|h|": out.belief[0].abs().mean(0), "g": seen["g"][0].float().mean(0),
+                "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0],
+                "|F|": out.recon[0].abs().mean(0)}
+        maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
+        now = world["frames"][scn.stems[fin.frame]]
+        bins = age_bin_index(fin.gt_age)
+        for j, (box, gid, c, k) in enumerate(zip(fin.gt_boxes, fin.gt_ids, fin.gt_class, bins)):
+            if c not in (vis, occ):
+                continue
+            v = cell_values(maps, r, box[0], box[1])
+            if v is None:
+                continue
+            motion = "parked" if float(now[str(int(gid))]["speed"]) < 1.0 else "moving"
+            name = f"visible {motion}" if c == vis else f"occluded_recent {motion} {age_bin_label(*AGE_BINS[k])}"
+            groups.setdefault(name, []).append(v + [float(j in found)])
+        rng = np.random.default_rng(fin.seed)
+        for _ in range(20):
+            x, y = rng.uniform(r[0], r[3]), rng.uniform(r[1], r[4])
+            if len(fin.gt_boxes) and np.hypot(fin.gt_boxes[:, 0] - x, fin.gt_boxes[:, 1] - y).min() < 5.0:
+                continue
+            v = cell_values(maps, r, x, y)
+            if v is not None:
+                groups.setdefault("empty ground", []).append(v)
+
+    hook = model.tce.phi.gate.register_forward_hook(lambda mod, inp, out: seen.__setitem__("g", torch.sigmoid(out)))
+    try:
+        run_stream(model, cfg, split, wild, progress=False, keep_outputs=read, scenarios=list(worlds))
+    finally:
+        hook.remove()
     out = {}
     nm = len(MAPS)
 

@@ -297,11 +297,12 @@ class StreamDataset(torch.utils.data.Dataset):
     """Every frame of a split in streaming order with the fixed ego (the evaluation order)."""
 
     def __init__(self, base: CoopDataset, cfg: Config, wild: WildConfig | None = None, max_frames: int = 0,
-                 scenario: str | None = None):
+                 scenario: str | list[str] | None = None):
         self.base = base
         self.cfg = cfg
         self.wild = wild or base.wild
-        self.items = [it for it in base.stream() if scenario is None or it[0].name == scenario]
+        keep = None if scenario is None else {scenario} if isinstance(scenario, str) else set(scenario)
+        self.items = [it for it in base.stream() if keep is None or it[0].name in keep]
         if max_frames and len(self.items) > max_frames:
             # the first max_frames frames in streaming order (the last scenario may be cut short)
             self.items = self.items[:max_frames]

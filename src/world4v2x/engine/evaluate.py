@@ -27,9 +27,11 @@ def _identity(x):
 
 @torch.no_grad()
 def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None = None, root=None,
-               max_frames: int = 0, progress: bool = True, keep_outputs=None, num_workers: int | None = None) -> dict:
-    """Streams every scenario of ``split`` in frame order (fixed ego, memory carried and reset at
-    scenario boundaries). Returns frames (for AP / stability), bytes and latencies per frame.
+               max_frames: int = 0, progress: bool = True, keep_outputs=None, num_workers: int | None = None,
+               scenarios=None) -> dict:
+    """Streams every scenario of ``split`` (or only those named in ``scenarios``) in frame order
+    (fixed ego, memory carried and reset at scenario boundaries). Returns frames (for AP /
+    stability), bytes and latencies per frame.
 
     ``keep_outputs``: optional callable(frame_input, model_output, boxes, scores) for figures.
     """
@@ -42,7 +44,7 @@ def run_stream(model, cfg: Config, split: str = "test", wild: WildConfig | None 
     num_workers = cfg.train.num_workers if num_workers is None else num_workers
     base = CoopDataset(cfg.data, wild, split, root=root)
     base.prime_for_workers(num_workers)
-    ds = StreamDataset(base, cfg, wild, max_frames=max_frames)
+    ds = StreamDataset(base, cfg, wild, max_frames=max_frames, scenario=scenarios)
     dev = next(net.parameters()).device
     loader = torch.utils.data.DataLoader(ds, batch_size=None, shuffle=False, num_workers=num_workers,
                                          collate_fn=_identity, generator=torch.Generator().manual_seed(0))
