@@ -8,7 +8,8 @@ frames since a member agent last hit it) it reads, in the order the frame comput
 the share of h taken from the history-consistent branch rather than from X^), |H| (the top ConvGRU
 state), M^ (the observability that mixes CDR's two predictions, eq. 7), |F| (the refined map the
 head sees, fed to the next frame's Phi unless ``model.tce.feedback`` feeds X^) and the heatmap
-score (the best of the 3 x 3 cells around the cell); the same at 20 random cells per frame at
+score (the best of the 3 x 3 cells around the cell), and O^ (the measured observability the
+memory's gates read, with `model.tce.observed_gates` only); the same at 20 random cells per frame at
 least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
 Beside the medians, each vehicle group's recall@0.5: the share of its vehicles matched at IoU 0.5
 by the boxes evaluation reports (the checkpoint's post-processing, its evidence gate included;
@@ -34,17 +35,19 @@ from world4v2x.engine.inference import load_trained
 from world4v2x.eval.ap import match_frame
 
 MAPS = ("heat", "|X^|", "|h|", "g", "|H|", "M^", "|F|")
+OBSERVED = "O^"  # read beside them where the memory's gates read it (model.tce.observed_gates)
 
 
 def cell_values(maps: dict, lidar_range, x: float, y: float) -> list | None:
-    """The ``MAPS`` at the BEV cell of (x, y) (ego frame), None outside the grid."""
+    """The ``maps`` (``MAPS`` first, the heatmap first of them) at the BEV cell of (x, y) (ego
+    frame), None outside the grid."""
     h, w = maps["M^"].shape
     ix = int(np.floor((x - lidar_range[0]) / (lidar_range[3] - lidar_range[0]) * w))
     iy = int(np.floor((y - lidar_range[1]) / (lidar_range[4] - lidar_range[1]) * h))
     if not (0 <= ix < w and 0 <= iy < h):
         return None
     heat = maps["heat"][max(0, iy - 1):iy + 2, max(0, ix - 1):ix + 2].max()
-    return [float(heat)] + [float(maps[k][iy, ix]) for k in MAPS[1:]]
+    return [float(heat)] + [float(v[iy, ix]) for k, v in maps.items() if k != "heat"]
 
 
 def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = "async", overrides=()) -> dict:
@@ -57,6 +60,7 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
     base = CoopDataset(cfg.data, wild, split)
     vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
     r = cfg.data.lidar_range
+    names = MAPS + ((OBSERVED,) if cfg.model.tce.observed_gates else ())
     groups: dict[str, list] = {}
     seen = {}  # Phi's gate of the frame, caught where the model computes it
     worlds = {}
@@ -73,6 +77,8 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
                 "|h|": out.belief[0].abs().mean(0), "g": seen["g"][0].float().mean(0),
                 "|H|": out.state.hidden[-1][0].abs().mean(0), "M^": out.m_hat[0, 0],
                 "|F|": out.recon[0].abs().mean(0)}
+        if names[-1] == OBSERVED:
+            maps[OBSERVED] = seen[OBSERVED][0, 0]
         maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
         now = world["frames"][scn.stems[fin.frame]]
         bins = age_bin_index(fin.gt_age)
@@ -94,13 +100,17 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
             if v is not None:
                 groups.setdefault("empty ground", []).append(v)
 
-    hook = model.tce.phi.gate.register_forward_hook(lambda mod, inp, out: seen.__setitem__("g", torch.sigmoid(out)))
+    def caught(mod, args, out):  # Phi's gate for Phi's inputs, and O^ where the gates read it
+        seen["g"] = mod.gate_of(*args)
+        seen[OBSERVED] = args[3]
+
+    hook = model.tce.phi.register_forward_hook(caught)
     try:
         run_stream(model, cfg, split, wild, progress=False, keep_outputs=read, scenarios=list(worlds))
     finally:
         hook.remove()
     out = {}
-    nm = len(MAPS)
+    nm = len(names)
 
     def order(name):  # empty ground, the visible, then the hidden by motion and age
         bin_of = {age_bin_label(*b): i for i, b in enumerate(AGE_BINS)}
@@ -109,7 +119,7 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
 
     for k, v in sorted(groups.items(), key=lambda kv: order(kv[0])):
         v = np.asarray(v)
-        out[k] = {"n": len(v), **dict(zip(MAPS, np.median(v[:, :nm], axis=0).round(4).tolist()))}
+        out[k] = {"n": len(v), **dict(zip(names, np.median(v[:, :nm], axis=0).round(4).tolist()))}
         if v.shape[1] > nm:
             out[k]["recall@0.5"] = round(float(v[:, nm].mean()), 4)
     return out
@@ -126,10 +136,11 @@ def main(argv=None) -> int:
     ap.add_argument("overrides", nargs="*", help="key=value, as eval takes them (post.evidence_frames=20)")
     a = ap.parse_args(argv)
     res = probe(a.checkpoint, a.data, a.split, a.scenarios, a.setting, a.overrides)
-    print(f"{'group (medians at the centre cell)':40s} {'n':>5s} " + " ".join(f"{k:>6s}" for k in MAPS) + "  recall@0.5")
+    names = [k for k in MAPS + (OBSERVED,) if k in next(iter(res.values()), {})]
+    print(f"{'group (medians at the centre cell)':40s} {'n':>5s} " + " ".join(f"{k:>6s}" for k in names) + "  recall@0.5")
     for k, v in res.items():
         rec = f"  {100 * v['recall@0.5']:9.1f} %" if "recall@0.5" in v else ""
-        print(f"{k:40s} {v['n']:5d} " + " ".join(f"{v[m]:6.3f}" for m in MAPS) + rec)
+        print(f"{k:40s} {v['n']:5d} " + " ".join(f"{v[m]:6.3f}" for m in names) + rec)
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
     return 0

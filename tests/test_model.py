@@ -6,6 +6,7 @@ import torch
 
 from world4v2x.config import ConfigError, load_config
 from world4v2x.data import ClipDataset, CoopDataset, StreamDataset, collate, collate_clips
+from world4v2x.deploy import ExportError, check_exportable
 from world4v2x.engine.train import ClipObjective, burn_in_frames
 from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
@@ -466,3 +467,42 @@ def test_carried_memory_goes_from_clip_to_clip(tiny_cfg):
     fobj = ClipObjective(fw, frame_wise)
     fobj(first)
     assert fobj.state_out is None
+
+
+def test_observed_gates_start_as_the_paper_gates_and_read_who_sees_what(tiny_cfg, clip_steps):
+    """``model.tce.observed_gates``: the memory's gates also read O^ = max_j warp(O_j), through
+    zero-initialised convolutions, so the file it is fine-tuned from loads and computes the same."""
+    torch.manual_seed(0)
+    paper = build_model(tiny_cfg).eval()
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.tce.observed_gates=true",
+                               "model.som.measured_dilation=0"])
+    gated = build_model(cfg).eval()
+    missing, unexpected = gated.load_state_dict(paper.state_dict(), strict=False)
+    assert not unexpected and missing and all("observed" in k for k in missing)
+    seen = []
+    gated.tce.register_forward_hook(lambda mod, args, out: seen.append(args[3]))
+    b0, b1 = clip_steps[0], clip_steps[1]
+    with torch.no_grad():
+        p0, g0 = paper(b0), gated(b0)
+        p1, g1 = paper(b1, p0.state), gated(b1, g0.state)
+    for p, g in ((p0, g0), (p1, g1)):
+        torch.testing.assert_close(g.maps["heatmap"], p.maps["heatmap"])
+        torch.testing.assert_close(g.state.hidden[-1], p.state.hidden[-1])
+    o_hat = seen[0]
+    assert o_hat.shape == (b0.batch_size, 1, *g0.x_hat.shape[-2:])
+    rows = int(b0.record_len.sum())
+    occ = gated.observed(b0.pillar_coords, rows, g0.x_hat.new_zeros((rows, 1, *g0.x_hat.shape[-2:])))
+    ego_occ = occ[[int(r) for r in np.cumsum([0] + b0.record_len.tolist()[:-1])]]
+    assert torch.all(o_hat >= ego_occ - 1e-6)  # the ego's own rays count; others' add to them
+    assert 0 < float(o_hat.mean()) < 1 and float((o_hat > ego_occ + 0.5).float().mean()) > 0  # others' rays add
+    # a trained observability weight changes the memory only through O^
+    with torch.no_grad():
+        gated.tce.grus[0].gates_observed.weight.fill_(0.5)
+        moved = gated(b0)
+    assert not torch.allclose(moved.state.hidden[0], g0.state.hidden[0])
+    with pytest.raises(ValueError, match="observed_gates"):
+        gated.tce(g0.state.hidden, g0.x_hat, g0.recon)
+    with pytest.raises(ExportError, match="observed_gates"):
+        check_exportable(gated, cfg)  # the agent graph sends no observability
+    with pytest.raises(ConfigError, match="model.tce.observed_gates needs model.tce.enabled"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.enabled=false"])

@@ -381,6 +381,15 @@ def test_memory_probe_reads_the_maps_at_each_vehicle_by_class_age_and_motion(tin
     want = [0.9] + [0.5 if k == "M^" else 0.0 for k in mp.MAPS[1:]]
     assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 5.0, -1.5) == want
     assert mp.cell_values(maps, [-8.0, -4.0, -3.0, 8.0, 4.0, 1.0], 8.5, 0.0) is None
+    assert "O^" not in res["empty ground"]
+    # with model.tce.observed_gates the gate read is the one the frame used (an observability
+    # bias that opens it fully shows), and O^ is read beside it
+    og = load_config("tiny", [f"data.root={tiny_data}", "model.tce.observed_gates=true"])
+    net = build_model(og)
+    torch.nn.init.constant_(net.tce.phi.gate_observed.bias, 30.0)
+    res = mp.probe(save_checkpoint(tmp_path / "og.pt", model=net, cfg=og), tiny_data, "test", scenarios=["0"])
+    assert all(v["g"] > 0.999 and 0 <= v["O^"] <= 1 for v in res.values())
+    assert any(v["O^"] == 1 for v in res.values())
     m3 = load_config("tiny", [f"data.root={tiny_data}", "model.tce.enabled=false", "model.cdr.enabled=false"])
     ck3 = save_checkpoint(tmp_path / "m3.pt", model=build_model(m3), cfg=m3)
     with pytest.raises(ValueError, match="without memory"):

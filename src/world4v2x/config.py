@@ -128,6 +128,12 @@ class TCEConfig:
     # Phi(H(t-1), X^(t), F(t-1))); fused, X^(t) (the aggregated observation: a box the refinement
     # made up is not fed back to re-create itself)
     feedback: Literal["refined", "fused"] = "refined"
+    # the measured observability O^ = max_j O_j (1 where some member agent's LiDAR returned a point
+    # in the cell or next to it, from the pillars; 0 in every agent's shadow) also enters the gate
+    # of Phi and the update and reset gates of every ConvGRU layer, through zero-initialised
+    # convolutions (a model given it starts as the file it is fine-tuned from): the paper's gates
+    # read features only, which cannot tell a cell nobody sees from empty ground
+    observed_gates: bool = False
 
 
 @dataclass
@@ -384,6 +390,9 @@ class Config:
         if self.model.som.measured and not self.model.som.enabled:
             raise ConfigError(f"{where}: model.som.measured needs model.som.enabled: true (without SOM there is "
                               "no mask to multiply by the measured observability)")
+        if self.model.tce.observed_gates and not self.model.tce.enabled:
+            raise ConfigError(f"{where}: model.tce.observed_gates needs model.tce.enabled: true (without TCE there "
+                              "are no memory gates to read the observability)")
         for i in range(3):
             if d.lidar_range[i + 3] <= d.lidar_range[i]:
                 raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")

@@ -47,6 +47,9 @@ def check_exportable(model, cfg) -> None:
         raise ExportError(f"model.comm.type={m.comm.type}: the ONNX export covers {covered}")
     if getattr(model.fusion, "uses_context", False) or model.history_frames > 0:
         raise ExportError(f"model.fusion.type={m.fusion.type}: it reads delays, history or side maps; the ONNX export covers {covered}")
+    if m.tce.enabled and m.tce.observed_gates:
+        raise ExportError("model.tce.observed_gates=true: the agent graph sends no measured observability for the "
+                          f"memory's gates; the ONNX export covers {covered} with the paper's gates")
     if m.cdr.enabled and m.cdr.inference_noise:
         raise ExportError("model.cdr.inference_noise=true: the seeded start noise is not part of the exported graph; "
                           "export with model.cdr.inference_noise=false (the shipped setting)")

@@ -92,7 +92,7 @@ class World4V2X(nn.Module):
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
-                                       gru_layers=m.tce.gru_layers)
+                                       gru_layers=m.tce.gru_layers, observed_gates=m.tce.observed_gates)
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels
@@ -174,9 +174,12 @@ class World4V2X(nn.Module):
         with self.timer("som"):
             x, m, _ = self.apply_som(x, batch.pillar_coords, rows)
         own = x[ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
+        # model.tce.observed_gates: each agent's measured observability O_j, warped with its map
+        observed = (self.observed(batch.pillar_coords, rows, x)
+                    if self.tce is not None and self.tce.observed_gates else None)
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
-            xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32)
+            xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32, observed=observed)
         ctx = None
         if getattr(self.fusion, "uses_context", False):
             ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
@@ -185,7 +188,8 @@ class World4V2X(nn.Module):
                                 state.history_valid if state is not None else None, comm.aux)
         x_hat, m_hat, belief, hidden, f, maps, denoise_loss = self.aggregate_and_refine(
             xw, mw, valid, batch.record_len, state.hidden if self.tce is not None else None,
-            state.recon if self.tce is not None else None, batch.seeds, fp32, ctx)
+            state.recon if self.tce is not None else None, batch.seeds, fp32, ctx,
+            observed=comm.observed if observed is not None else None)
         new_state = None
         if self.stateful:
             hist, hvalid = state.history, state.history_valid
@@ -217,11 +221,12 @@ class World4V2X(nn.Module):
         or the aggregated X^(t)."""
         return f if self.feedback == "refined" else x_hat
 
-    def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None):
+    def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None, observed=None):
         """Steps 4-7 on the maps in the ego frame: aggregation (X^, M^, U^), TCE on the warped
         memory (``hidden``, ``recon``; None without TCE), CDR and the head. ``record_len`` None:
-        all rows are one sample's agents (the exported ego graph). Returns (x_hat, m_hat, belief,
-        new hidden, F(t), head maps, denoising loss or None)."""
+        all rows are one sample's agents (the exported ego graph). ``observed``: the agents'
+        measured observability in the ego frame (rows, 1, H, W), which ``model.tce.observed_gates``
+        needs. Returns (x_hat, m_hat, belief, new hidden, F(t), head maps, denoising loss or None)."""
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
         with self.timer("fusion"):
             if ctx is not None:
@@ -233,7 +238,8 @@ class World4V2X(nn.Module):
         # 5. TCE: h = Phi(H, X^, F); H(t) = ConvGRU(H, h) (H(t-1), F(t-1) already ego-motion-warped)
         with self.timer("tce"):
             if self.tce is not None:
-                belief, hidden = self.tce(hidden, x_hat, recon)
+                o_hat = self._max_mask(observed, valid, record_len) if observed is not None else None
+                belief, hidden = self.tce(hidden, x_hat, recon, o_hat)
                 belief, hidden = belief.float(), [hl.float() for hl in hidden]
             else:
                 belief, hidden = None, []  # no memory: nothing to carry or warp
@@ -253,12 +259,14 @@ class World4V2X(nn.Module):
         return x_hat, m_hat, belief, hidden, f, maps, denoise_loss
 
     # ------------------------------------------------------------------------------------------
-    def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch, state: WorldState | None = None, fp32=None):
+    def communicate(self, x: torch.Tensor, m: torch.Tensor, batch: CoopBatch, state: WorldState | None = None, fp32=None,
+                    observed: torch.Tensor | None = None):
         """What every non-ego agent sends (``self.comm``), warped into its ego's frame.
 
         A sender-frame module runs before the warp, an ego-frame module after it. Returns (x, m,
         valid, CommResult) with x / m / valid (sum N, ., H, W) in the ego frame; the result's
-        per-agent ``aux`` maps are warped with x."""
+        per-agent ``aux`` maps are warped with x, and so is ``observed`` (the agents' measured
+        observability, sent beside the map), returned as the result's ``observed``."""
         fp32 = fp32 or (lambda: full_precision(x.device))
         rows = x.shape[0]
         egos = ego_rows(batch)
@@ -293,12 +301,14 @@ class World4V2X(nn.Module):
                 w = iter(torch.split(warped, moved_sizes))
                 return torch.cat([next(w) if o else c for c, o in zip(torch.split(full, sizes), other)])
 
-            maps = [x, m] + [res.aux[k].float() for k in spatial]
+            maps = [x, m] + [res.aux[k].float() for k in spatial] + ([observed] if observed is not None else [])
             with fp32():
                 warped, ok = warp_with_validity([moved(v) for v in maps], moved(t), self.bev_range)
             x, m, valid = put_back(x, warped[0]), put_back(m, warped[1]), put_back(valid, ok)
             for k, full, w in zip(spatial, maps[2:], warped[2:]):
                 res.aux[k] = put_back(full, w)
+            if observed is not None:
+                observed = put_back(observed, warped[-1])
         if self.comm.frame == "ego":
             ctx.valid = valid
             ctx.memory = state.memory if state is not None else None
@@ -306,6 +316,7 @@ class World4V2X(nn.Module):
             x, m = res.x.float(), res.m.float()
             if res.valid is not None:
                 valid = res.valid
+        res.observed = observed
         return x, m, valid, res
 
     @staticmethod

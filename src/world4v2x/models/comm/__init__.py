@@ -79,7 +79,9 @@ class CommContext:
 class CommResult:
     """x / m / valid after communication (ego rows unchanged); messages: per stacked row a
     Message (None for the ego rows); aux: maps for the fusion (e.g. ``confidence``, ``weight``);
-    memory: the updated receiver memory (stateful modules)."""
+    memory: the updated receiver memory (stateful modules); observed: the agents' measured
+    observability in the ego frame, warped with x (``model.tce.observed_gates``; set by the model).
+    """
 
     x: torch.Tensor
     m: torch.Tensor
@@ -87,6 +89,7 @@ class CommResult:
     valid: torch.Tensor | None = None
     aux: dict = field(default_factory=dict)
     memory: list | None = None
+    observed: torch.Tensor | None = None
 
 
 def gaussian_kernel(sigma: float, size: int = 5) -> torch.Tensor:

@@ -8,19 +8,43 @@ import torch.nn as nn
 from ...precision import compute_dtype
 
 
-class ConvGRUCell(nn.Module):
-    """Spatial GRU: gates and candidate from 3x3 convolutions of [input, hidden]."""
+def observed_gate(channels: int) -> nn.Conv2d:
+    """A 3x3 convolution from the measured observability (1 channel) to a gate's logits,
+    zero-initialised: a model given it starts as the one without it (``model.tce.observed_gates``)."""
+    conv = nn.Conv2d(1, channels, 3, padding=1)
+    nn.init.zeros_(conv.weight)
+    nn.init.zeros_(conv.bias)
+    return conv
 
-    def __init__(self, *, in_channels: int, hidden_channels: int, kernel_size: int = 3):
+
+class ConvGRUCell(nn.Module):
+    """Spatial GRU: gates and candidate from 3x3 convolutions of [input, hidden].
+
+    ``observed_gates``: the update and reset gates also read the measured observability O^
+    (``observed_gate``), so that a cell no ray reached can keep its memory where observed empty
+    ground would overwrite it."""
+
+    def __init__(self, *, in_channels: int, hidden_channels: int, kernel_size: int = 3, observed_gates: bool = False):
         super().__init__()
         p = kernel_size // 2
         self.gates = nn.Conv2d(in_channels + hidden_channels, 2 * hidden_channels, kernel_size, padding=p)
         self.cand = nn.Conv2d(in_channels + hidden_channels, hidden_channels, kernel_size, padding=p)
+        self.gates_observed = observed_gate(2 * hidden_channels) if observed_gates else None
 
-    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        z, r = torch.sigmoid(self.gates(torch.cat([x, h], 1))).chunk(2, dim=1)
+    def forward(self, x: torch.Tensor, h: torch.Tensor, observed: torch.Tensor | None = None) -> torch.Tensor:
+        logits = self.gates(torch.cat([x, h], 1))
+        if self.gates_observed is not None:
+            logits = logits + self.gates_observed(_needed(observed, x))
+        z, r = torch.sigmoid(logits).chunk(2, dim=1)
         n = torch.tanh(self.cand(torch.cat([x, r * h], 1)))
         return (1 - z) * h + z * n
+
+
+def _needed(observed: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+    if observed is None:
+        raise ValueError("model.tce.observed_gates: the memory's gates need the measured observability O^ "
+                         "(the agents' pillars), and none was passed")
+    return observed.to(like.dtype)
 
 
 class ConsistencyOperator(nn.Module):
@@ -29,9 +53,10 @@ class ConsistencyOperator(nn.Module):
     a = convs([H, X^, F]);  g = sigmoid(conv([H, X^, F]));  h = g * a + (1 - g) * proj(X^).
     The gate decides, per cell, how much of the history-consistent evidence replaces the
     current observation; at a scene start (zero memory) h falls back to the observation.
+    ``observed_gates``: g also reads the measured observability O^ (``observed_gate``).
     """
 
-    def __init__(self, *, feat_channels: int, hidden_channels: int, layers: int = 2):
+    def __init__(self, *, feat_channels: int, hidden_channels: int, layers: int = 2, observed_gates: bool = False):
         super().__init__()
         cin = hidden_channels + 2 * feat_channels
         convs = []
@@ -41,33 +66,53 @@ class ConsistencyOperator(nn.Module):
         self.body = nn.Sequential(*convs)
         self.gate = nn.Conv2d(cin, hidden_channels, 3, padding=1)
         self.proj = nn.Conv2d(feat_channels, hidden_channels, 1)
+        self.gate_observed = observed_gate(hidden_channels) if observed_gates else None
 
-    def forward(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor) -> torch.Tensor:
+    def forward(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor,
+                observed: torch.Tensor | None = None) -> torch.Tensor:
         z = compute_dtype(torch.cat([hidden, x_hat, recon], dim=1))  # feeds two convolutions: cast once
-        g = torch.sigmoid(self.gate(z))
+        g = self._gate(z, observed)
         return g * self.body(z) + (1 - g) * self.proj(x_hat)
+
+    def gate_of(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor,
+                observed: torch.Tensor | None = None) -> torch.Tensor:
+        """g of ``forward`` for the same inputs (what a probe reads)."""
+        return self._gate(compute_dtype(torch.cat([hidden, x_hat, recon], dim=1)), observed)
+
+    def _gate(self, z: torch.Tensor, observed: torch.Tensor | None) -> torch.Tensor:
+        logits = self.gate(z)
+        if self.gate_observed is not None:
+            logits = logits + self.gate_observed(_needed(observed, z))
+        return torch.sigmoid(logits)
 
 
 class TemporalConsistencyEncoder(nn.Module):
     """h = Phi(H_top(t-1), X^, F(t-1));  H_l(t) = ConvGRU_l(input_l, H_l(t-1)), input_0 = h.
 
     Returns (h, new hidden list). The caller has already warped the state by the ego motion.
+    ``observed_gates``: every gate (Phi's and the GRUs') also reads ``observed``, the measured
+    observability O^ = max_j O_j in the ego frame (B, 1, H, W), which ``forward`` then needs.
     """
 
-    def __init__(self, *, feat_channels: int, hidden_channels: int = 64, phi_layers: int = 2, gru_layers: int = 2):
+    def __init__(self, *, feat_channels: int, hidden_channels: int = 64, phi_layers: int = 2, gru_layers: int = 2,
+                 observed_gates: bool = False):
         super().__init__()
         self.hidden_channels = hidden_channels
         self.gru_layers = gru_layers
-        self.phi = ConsistencyOperator(feat_channels=feat_channels, hidden_channels=hidden_channels, layers=phi_layers)
+        self.observed_gates = observed_gates
+        self.phi = ConsistencyOperator(feat_channels=feat_channels, hidden_channels=hidden_channels, layers=phi_layers,
+                                       observed_gates=observed_gates)
         self.grus = nn.ModuleList(
-            ConvGRUCell(in_channels=hidden_channels, hidden_channels=hidden_channels) for _ in range(gru_layers)
+            ConvGRUCell(in_channels=hidden_channels, hidden_channels=hidden_channels, observed_gates=observed_gates)
+            for _ in range(gru_layers)
         )
 
-    def forward(self, hidden: list[torch.Tensor], x_hat: torch.Tensor, recon: torch.Tensor):
-        h = self.phi(hidden[-1], x_hat, recon)
+    def forward(self, hidden: list[torch.Tensor], x_hat: torch.Tensor, recon: torch.Tensor,
+                observed: torch.Tensor | None = None):
+        h = self.phi(hidden[-1], x_hat, recon, observed)
         new, inp = [], h
         for cell, hl in zip(self.grus, hidden):
-            hl = cell(inp, hl)
+            hl = cell(inp, hl, observed)
             new.append(hl)
             inp = hl
         return h, new
