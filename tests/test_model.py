@@ -506,3 +506,42 @@ def test_observed_gates_start_as_the_paper_gates_and_read_who_sees_what(tiny_cfg
         check_exportable(gated, cfg)  # the agent graph sends no observability
     with pytest.raises(ConfigError, match="model.tce.observed_gates needs model.tce.enabled"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.enabled=false"])
+
+
+def test_observed_prior_opens_the_memory_only_where_no_agent_sees():
+    """``model.tce.observed_prior`` p: the observability convolutions start so that at an
+    unobserved cell Phi's gate logit is p higher and each GRU update gate's p lower (the reset gate
+    unchanged); an observed cell starts as with the zero start."""
+    from world4v2x.models.memory import ConsistencyOperator, ConvGRUCell
+
+    torch.manual_seed(0)
+    feat, hid, p = 4, 6, 2.0
+    observed = torch.zeros(1, 1, 9, 9)
+    observed[..., :, :4] = 1.0  # left: every agent's rays; right (columns 5-8, away from the edge): nobody's
+    hidden, x_hat, recon = torch.randn(1, hid, 9, 9), torch.randn(1, feat, 9, 9), torch.randn(1, feat, 9, 9)
+    zero = ConsistencyOperator(feat_channels=feat, hidden_channels=hid, observed_gates=True)
+    prior = ConsistencyOperator(feat_channels=feat, hidden_channels=hid, observed_gates=True, observed_prior=p)
+    prior.load_state_dict({k: v for k, v in zero.state_dict().items() if "observed" not in k}, strict=False)
+    logit = lambda m: torch.logit(m.gate_of(hidden, x_hat, recon, observed).double())  # noqa: E731
+    diff = logit(prior) - logit(zero)
+    torch.testing.assert_close(diff[..., :, :3], torch.zeros_like(diff[..., :, :3]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(diff[..., :, 5:], torch.full_like(diff[..., :, 5:], p), atol=1e-4, rtol=0)
+
+    cell0 = ConvGRUCell(in_channels=hid, hidden_channels=hid, observed_gates=True)
+    cellp = ConvGRUCell(in_channels=hid, hidden_channels=hid, observed_gates=True, observed_prior=p)
+    cellp.load_state_dict({k: v for k, v in cell0.state_dict().items() if "observed" not in k}, strict=False)
+    x, h = torch.randn(1, hid, 9, 9), torch.randn(1, hid, 9, 9)
+    with torch.no_grad():
+        out0, outp = cell0(x, h, observed), cellp(x, h, observed)
+    torch.testing.assert_close(outp[..., :, :3], out0[..., :, :3])
+    # unobserved: z is smaller, so the new state lies nearer the old one
+    assert float((outp - h)[..., :, 5:].abs().mean()) < 0.8 * float((out0 - h)[..., :, 5:].abs().mean())
+    with torch.no_grad():
+        off = cellp.gates_observed(torch.zeros(1, 1, 3, 3))[0, :, 1, 1]
+    torch.testing.assert_close(off, torch.tensor([-p] * hid + [0.0] * hid))  # update gates down, reset unchanged
+
+    with pytest.raises(ConfigError, match="model.tce.observed_prior needs model.tce.observed_gates"):
+        load_config("tiny", ["model.tce.observed_prior=2"])
+    with pytest.raises(ConfigError, match="model.tce.observed_prior: expected a finite number >= 0"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=-1"])
+    assert load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=2"]).model.tce.observed_prior == 2.0

@@ -134,6 +134,12 @@ class TCEConfig:
     # convolutions (a model given it starts as the file it is fine-tuned from): the paper's gates
     # read features only, which cannot tell a cell nobody sees from empty ground
     observed_gates: bool = False
+    # with observed_gates, where those convolutions start: 0 (zero, the file's function); p > 0: at
+    # a cell no agent observes, Phi's gate logit starts p higher (h takes more of the history
+    # branch) and each ConvGRU update gate's p lower (more of the state kept), observed cells as
+    # without it. A zero start moves the gates little in a fine-tuning; this sets the hypothesis'
+    # direction and lets training undo it
+    observed_prior: float = 0.0
 
 
 @dataclass
@@ -393,6 +399,12 @@ class Config:
         if self.model.tce.observed_gates and not self.model.tce.enabled:
             raise ConfigError(f"{where}: model.tce.observed_gates needs model.tce.enabled: true (without TCE there "
                               "are no memory gates to read the observability)")
+        if self.model.tce.observed_prior and not self.model.tce.observed_gates:
+            raise ConfigError(f"{where}: model.tce.observed_prior needs model.tce.observed_gates: true (it sets where "
+                              "the gates' observability convolutions start)")
+        if not math.isfinite(self.model.tce.observed_prior) or self.model.tce.observed_prior < 0:
+            raise ConfigError(f"{where}: model.tce.observed_prior: expected a finite number >= 0 (a logit offset), "
+                              f"got {self.model.tce.observed_prior}")
         for i in range(3):
             if d.lidar_range[i + 3] <= d.lidar_range[i]:
                 raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")

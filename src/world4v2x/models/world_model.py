@@ -92,7 +92,8 @@ class World4V2X(nn.Module):
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
-                                       gru_layers=m.tce.gru_layers, observed_gates=m.tce.observed_gates)
+                                       gru_layers=m.tce.gru_layers, observed_gates=m.tce.observed_gates,
+                                       observed_prior=m.tce.observed_prior)
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels

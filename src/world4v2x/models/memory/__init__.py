@@ -8,12 +8,23 @@ import torch.nn as nn
 from ...precision import compute_dtype
 
 
-def observed_gate(channels: int) -> nn.Conv2d:
-    """A 3x3 convolution from the measured observability (1 channel) to a gate's logits,
-    zero-initialised: a model given it starts as the one without it (``model.tce.observed_gates``)."""
+def observed_gate(channels: int, prior: list[float] | None = None) -> nn.Conv2d:
+    """A 3x3 convolution from the measured observability (1 channel) to a gate's logits.
+
+    Zero-initialised (``prior`` None): a model given it starts as the one without it
+    (``model.tce.observed_gates``). ``prior``: per output channel, the logit offset the gate starts
+    with at a cell no agent observes (O^ = 0): bias ``prior`` and centre weight ``-prior`` (the other
+    taps 0), so an observed cell (O^ = 1) starts as without it (``model.tce.observed_prior``)."""
     conv = nn.Conv2d(1, channels, 3, padding=1)
     nn.init.zeros_(conv.weight)
     nn.init.zeros_(conv.bias)
+    if prior is not None:
+        if len(prior) != channels:
+            raise ValueError(f"observed_gate: {len(prior)} prior offsets for {channels} gate channels")
+        with torch.no_grad():
+            offset = torch.tensor(prior, dtype=conv.bias.dtype)
+            conv.bias.copy_(offset)
+            conv.weight[:, 0, 1, 1] = -offset
     return conv
 
 
@@ -22,14 +33,17 @@ class ConvGRUCell(nn.Module):
 
     ``observed_gates``: the update and reset gates also read the measured observability O^
     (``observed_gate``), so that a cell no ray reached can keep its memory where observed empty
-    ground would overwrite it."""
+    ground would overwrite it. ``observed_prior`` p: at an unobserved cell the update gate z starts
+    with its logit lowered by p (more of the state kept), the reset gate as without it."""
 
-    def __init__(self, *, in_channels: int, hidden_channels: int, kernel_size: int = 3, observed_gates: bool = False):
+    def __init__(self, *, in_channels: int, hidden_channels: int, kernel_size: int = 3, observed_gates: bool = False,
+                 observed_prior: float = 0.0):
         super().__init__()
         p = kernel_size // 2
         self.gates = nn.Conv2d(in_channels + hidden_channels, 2 * hidden_channels, kernel_size, padding=p)
         self.cand = nn.Conv2d(in_channels + hidden_channels, hidden_channels, kernel_size, padding=p)
-        self.gates_observed = observed_gate(2 * hidden_channels) if observed_gates else None
+        prior = [-observed_prior] * hidden_channels + [0.0] * hidden_channels if observed_prior else None
+        self.gates_observed = observed_gate(2 * hidden_channels, prior) if observed_gates else None
 
     def forward(self, x: torch.Tensor, h: torch.Tensor, observed: torch.Tensor | None = None) -> torch.Tensor:
         logits = self.gates(torch.cat([x, h], 1))
@@ -53,10 +67,12 @@ class ConsistencyOperator(nn.Module):
     a = convs([H, X^, F]);  g = sigmoid(conv([H, X^, F]));  h = g * a + (1 - g) * proj(X^).
     The gate decides, per cell, how much of the history-consistent evidence replaces the
     current observation; at a scene start (zero memory) h falls back to the observation.
-    ``observed_gates``: g also reads the measured observability O^ (``observed_gate``).
+    ``observed_gates``: g also reads the measured observability O^ (``observed_gate``);
+    ``observed_prior`` p: at an unobserved cell g starts with its logit raised by p (more history).
     """
 
-    def __init__(self, *, feat_channels: int, hidden_channels: int, layers: int = 2, observed_gates: bool = False):
+    def __init__(self, *, feat_channels: int, hidden_channels: int, layers: int = 2, observed_gates: bool = False,
+                 observed_prior: float = 0.0):
         super().__init__()
         cin = hidden_channels + 2 * feat_channels
         convs = []
@@ -66,7 +82,8 @@ class ConsistencyOperator(nn.Module):
         self.body = nn.Sequential(*convs)
         self.gate = nn.Conv2d(cin, hidden_channels, 3, padding=1)
         self.proj = nn.Conv2d(feat_channels, hidden_channels, 1)
-        self.gate_observed = observed_gate(hidden_channels) if observed_gates else None
+        prior = [observed_prior] * hidden_channels if observed_prior else None
+        self.gate_observed = observed_gate(hidden_channels, prior) if observed_gates else None
 
     def forward(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor,
                 observed: torch.Tensor | None = None) -> torch.Tensor:
@@ -95,15 +112,16 @@ class TemporalConsistencyEncoder(nn.Module):
     """
 
     def __init__(self, *, feat_channels: int, hidden_channels: int = 64, phi_layers: int = 2, gru_layers: int = 2,
-                 observed_gates: bool = False):
+                 observed_gates: bool = False, observed_prior: float = 0.0):
         super().__init__()
         self.hidden_channels = hidden_channels
         self.gru_layers = gru_layers
         self.observed_gates = observed_gates
         self.phi = ConsistencyOperator(feat_channels=feat_channels, hidden_channels=hidden_channels, layers=phi_layers,
-                                       observed_gates=observed_gates)
+                                       observed_gates=observed_gates, observed_prior=observed_prior)
         self.grus = nn.ModuleList(
-            ConvGRUCell(in_channels=hidden_channels, hidden_channels=hidden_channels, observed_gates=observed_gates)
+            ConvGRUCell(in_channels=hidden_channels, hidden_channels=hidden_channels, observed_gates=observed_gates,
+                        observed_prior=observed_prior)
             for _ in range(gru_layers)
         )
 
