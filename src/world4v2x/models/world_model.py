@@ -172,12 +172,14 @@ class World4V2X(nn.Module):
             with fp32():
                 state = self._prepare_state(state, batch, x)
         # 2. SOM: C_j = sigmoid(conv(X_j)); M_j = S(C_j); X_j <- X_j * M_j (what is sent)
+        # the agents' measured observability O_j, once, for the SOM (model.som.measured) and for the
+        # memory's gates (model.tce.observed_gates: warped with the maps)
+        gates_read = self.tce is not None and self.tce.observed_gates
         with self.timer("som"):
-            x, m, _ = self.apply_som(x, batch.pillar_coords, rows)
+            o = self.observed(batch.pillar_coords, rows, x) if self.som.measured or gates_read else None
+            x, m, _ = self.apply_som(x, batch.pillar_coords, rows, observed=o)
         own = x[ego_rows(batch)]  # the ego's own map (the history of fusions that keep one)
-        # model.tce.observed_gates: each agent's measured observability O_j, warped with its map
-        observed = (self.observed(batch.pillar_coords, rows, x)
-                    if self.tce is not None and self.tce.observed_gates else None)
+        observed = o if gates_read else None
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
             xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32, observed=observed)
@@ -190,7 +192,7 @@ class World4V2X(nn.Module):
         x_hat, m_hat, belief, hidden, f, maps, denoise_loss = self.aggregate_and_refine(
             xw, mw, valid, batch.record_len, state.hidden if self.tce is not None else None,
             state.recon if self.tce is not None else None, batch.seeds, fp32, ctx,
-            observed=comm.observed if observed is not None else None)
+            observed=comm.observed)
         new_state = None
         if self.stateful:
             hist, hvalid = state.history, state.history_valid
@@ -208,14 +210,18 @@ class World4V2X(nn.Module):
                            denoise_loss, current=current)
 
     def observed(self, coords: torch.Tensor, rows: int, x: torch.Tensor) -> torch.Tensor:
-        """``model.som.measured``: each agent's measured observability O_j on its feature map."""
+        """Each agent's measured observability O_j on its feature map (``model.som.measured``,
+        ``model.tce.observed_gates``)."""
         return measured_observability(coords, rows, (self.encoder.ny, self.encoder.nx), x.shape[-2:],
                                       self.measured_dilation)
 
-    def apply_som(self, x: torch.Tensor, coords: torch.Tensor, rows: int):
+    def apply_som(self, x: torch.Tensor, coords: torch.Tensor, rows: int, observed: torch.Tensor | None = None):
         """SOM on the (rows, D, H, W) maps, given the rows' pillars ``coords`` (P, 3) for the
-        measured observability where ``model.som.measured`` asks for it: (X * M, M, C)."""
-        return self.som(x, self.observed(coords, rows, x) if self.som.measured else None)
+        measured observability where ``model.som.measured`` asks for it (``observed``: that
+        observability, already computed): (X * M, M, C)."""
+        if self.som.measured and observed is None:
+            observed = self.observed(coords, rows, x)
+        return self.som(x, observed if self.som.measured else None)
 
     def fed_back(self, x_hat: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """The map the memory carries to the next frame beside H (``model.tce.feedback``): F(t),
