@@ -12,7 +12,7 @@ from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
 from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
-from world4v2x.models.observability import measured_observability, normalise_and_scale
+from world4v2x.models.observability import free_space, measured_observability, normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
 
 
@@ -469,18 +469,25 @@ def test_carried_memory_goes_from_clip_to_clip(tiny_cfg):
     assert fobj.state_out is None
 
 
-def test_observed_gates_start_as_the_paper_gates_and_read_who_sees_what(tiny_cfg, clip_steps):
-    """``model.tce.observed_gates``: the memory's gates also read O^ = max_j warp(O_j), through
-    zero-initialised convolutions, so the file it is fine-tuned from loads and computes the same."""
+def _gated_from_paper(tiny_cfg, overrides):
+    """The paper's TCE and one with ``model.tce.observed_gates`` (+ ``overrides``) that loads its
+    weights, the gates' convolutions left at their start; and the list the gated memory's
+    observability input is caught in, frame by frame."""
     torch.manual_seed(0)
     paper = build_model(tiny_cfg).eval()
-    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.tce.observed_gates=true",
-                               "model.som.measured_dilation=0"])
+    cfg = load_config("tiny", [f"data.root={tiny_cfg.data.root}", "model.tce.observed_gates=true", *overrides])
     gated = build_model(cfg).eval()
     missing, unexpected = gated.load_state_dict(paper.state_dict(), strict=False)
     assert not unexpected and missing and all("observed" in k for k in missing)
     seen = []
     gated.tce.register_forward_hook(lambda mod, args, out: seen.append(args[3]))
+    return paper, gated, cfg, seen
+
+
+def test_observed_gates_start_as_the_paper_gates_and_read_who_sees_what(tiny_cfg, clip_steps):
+    """``model.tce.observed_gates``: the memory's gates also read O^ = max_j warp(O_j), through
+    zero-initialised convolutions, so the file it is fine-tuned from loads and computes the same."""
+    paper, gated, cfg, seen = _gated_from_paper(tiny_cfg, ["model.som.measured_dilation=0"])
     b0, b1 = clip_steps[0], clip_steps[1]
     with torch.no_grad():
         p0, g0 = paper(b0), gated(b0)
@@ -545,3 +552,72 @@ def test_observed_prior_opens_the_memory_only_where_no_agent_sees():
     with pytest.raises(ConfigError, match="model.tce.observed_prior: expected a finite number >= 0"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=-1"])
     assert load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=2"]).model.tce.observed_prior == 2.0
+
+
+def test_free_space_marks_the_cells_a_ray_crossed_at_car_height_in_the_ego_frame():
+    """``free_space``: one ray per pillar to its lowest return; a cell is free where the ray is in
+    the ego-frame band (here 0.3-1.4 m above the ego's ground, its sensor at 1.9 m), up to 0.6 m
+    short of the return; another agent's rays are taken into the ego frame with its transform."""
+    bev, size, band = (-51.2, -25.6, 51.2, 25.6), (64, 128), (-1.6, -0.5)
+    pil = torch.zeros(3, 4, 4)
+    pil[0, 0] = torch.tensor([20.0, 0.1, -1.9, 0.0])  # the ego's ground return 20 m ahead
+    pil[0, 1] = torch.tensor([20.2, 0.1, -1.0, 0.0])  # higher in the same pillar: not the ray's end
+    pil[1, 0] = torch.tensor([10.0, 5.0, -1.0, 0.0])  # a car-height return: free up to 0.6 m short of it
+    pil[2, 0] = torch.tensor([15.0, 0.1, -4.5, 0.0])  # a roadside unit 4.5 m up, 10 m to the ego's left
+    counts, coords = torch.tensor([2, 1, 1]), torch.tensor([[0, 0, 0], [0, 0, 0], [1, 0, 0]])
+    t = torch.eye(4).repeat(2, 1, 1)
+    t[1, :3, 3] = torch.tensor([0.0, 10.0, 2.6])
+    fr = free_space(pil, counts, coords, t, 2, size, bev, band)
+    assert fr.shape == (2, 1, *size) and set(fr.unique().tolist()) <= {0.0, 1.0}
+
+    def at(row, x, y):
+        return float(fr[row, 0, int((y + 25.6) / 0.8), int((x + 51.2) / 0.8)])
+
+    # ground ray: in the band from 1.9 - 1.4 = 0.5 m below the sensor (x = 5.3) to 1.6 m (x = 16.8)
+    assert [at(0, x, 0.1) for x in (3.0, 6.0, 10.0, 16.0, 18.0, 20.0)] == [0, 1, 1, 1, 0, 0]
+    # car-height ray to (10, 5, -1.0): enters the band at half way, stops 0.6 m short of its return
+    assert [at(0, x, x / 2) for x in (4.0, 6.0, 9.0, 9.9)] == [0, 1, 1, 0]
+    # the roadside ray, in the ego frame from (0, 10, 2.6) to (15, 10, -1.9): in the band from
+    # x = 10.3 to 14.0, only in its own row
+    assert [at(1, x, 10.1) for x in (8.0, 11.0, 13.5, 14.7)] == [0, 1, 1, 0] and at(0, 12.0, 10.1) == 0
+    assert free_space(pil[:0], counts[:0], coords[:0], t, 2, size, bev, band).sum() == 0
+
+
+def test_free_space_gates_forget_where_rays_see_empty_and_hold_where_nobody_sees(tiny_cfg, clip_steps):
+    """``model.tce.free_space``: the gates read [O^, Fr^ (1 - O^)]; with ``observed_prior`` p a cell
+    seen empty starts with the opposite offset of an unknown one (Phi's gate -p against +p, the GRU
+    update gates +p against -p), a hit cell with none; zero-started, the model computes as the file
+    it is fine-tuned from."""
+    from world4v2x.models.memory import ConvGRUCell, observed_gate
+
+    p = 2.0
+    conv = observed_gate(3, [p] * 3, free=True)
+    maps = torch.zeros(1, 2, 3, 3)
+    with torch.no_grad():
+        unknown = conv(maps)[0, :, 1, 1]
+        maps[:, 0] = 1.0
+        hit = conv(maps)[0, :, 1, 1]
+        maps[:, 0], maps[:, 1] = 0.0, 1.0
+        free = conv(maps)[0, :, 1, 1]
+    torch.testing.assert_close(unknown, torch.full((3,), p))
+    torch.testing.assert_close(hit, torch.zeros(3))
+    torch.testing.assert_close(free, torch.full((3,), -p))
+    cell = ConvGRUCell(in_channels=4, hidden_channels=4, observed_gates=True, observed_prior=p, free_space=True)
+    with torch.no_grad():
+        z_free = cell.gates_observed(maps)[0, :, 1, 1]
+    torch.testing.assert_close(z_free, torch.tensor([p] * 4 + [0.0] * 4))  # the state replaced, reset unchanged
+
+    paper, gated, _, seen = _gated_from_paper(tiny_cfg, ["model.tce.free_space=true"])
+    b0 = clip_steps[0]
+    with torch.no_grad():
+        p0, g0 = paper(b0), gated(b0)
+    torch.testing.assert_close(g0.maps["heatmap"], p0.maps["heatmap"])
+    o_hat = seen[0]
+    assert o_hat.shape == (b0.batch_size, 2, *g0.x_hat.shape[-2:])
+    hit, seen_free = o_hat[:, 0], o_hat[:, 1]
+    assert float((hit + seen_free).max()) <= 1 + 1e-6 and float(seen_free[hit == 1].abs().max()) == 0.0  # a hit is not free
+    assert 0 < float(seen_free.mean()) < 1 and float(((hit + seen_free) == 0).float().mean()) > 0  # some unknown left
+    with pytest.raises(ConfigError, match="model.tce.free_space needs model.tce.observed_gates"):
+        load_config("tiny", ["model.tce.free_space=true"])
+    with pytest.raises(ConfigError, match="model.tce.free_z must be"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.free_space=true", "model.tce.free_z=[-0.5,-1.6]"])

@@ -140,6 +140,15 @@ class TCEConfig:
     # without it. A zero start moves the gates little in a fine-tuning; this sets the hypothesis'
     # direction and lets training undo it
     observed_prior: float = 0.0
+    # with observed_gates, the gates also read where the agents' rays saw empty space: Fr^, the
+    # cells a LiDAR ray crossed at car height (ego-frame z within free_z) on its way to a return
+    # and no return lies in (one ray per pillar, ray-cast in the ego frame with the transmitted
+    # poses). O^ alone is 0 on empty ground far from a sensor as in a shadow; with Fr^ a cell is
+    # hit, seen empty or unknown. With observed_prior p, a cell seen empty starts with the
+    # opposite offset: Phi's gate p lower (the observation replaces the memory), the update gates
+    # p higher
+    free_space: bool = False
+    free_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
 
 
 @dataclass
@@ -402,6 +411,13 @@ class Config:
         if self.model.tce.observed_prior and not self.model.tce.observed_gates:
             raise ConfigError(f"{where}: model.tce.observed_prior needs model.tce.observed_gates: true (it sets where "
                               "the gates' observability convolutions start)")
+        if self.model.tce.free_space and not self.model.tce.observed_gates:
+            raise ConfigError(f"{where}: model.tce.free_space needs model.tce.observed_gates: true (the free space "
+                              "enters the gates through their observability convolutions)")
+        fz = self.model.tce.free_z
+        if len(fz) != 2 or not all(math.isfinite(float(v)) for v in fz) or not float(fz[0]) < float(fz[1]):
+            raise ConfigError(f"{where}: model.tce.free_z must be [low, high] with low < high (ego-frame metres, "
+                              f"the car-height band), got {fz}")
         if not math.isfinite(self.model.tce.observed_prior) or self.model.tce.observed_prior < 0:
             raise ConfigError(f"{where}: model.tce.observed_prior: expected a finite number >= 0 (a logit offset), "
                               f"got {self.model.tce.observed_prior}")

@@ -66,3 +66,57 @@ class SpatialObservabilityMask(nn.Module):
         if observed is None:
             raise ValueError("model.som.measured: the SOM needs the measured observability (the agents' pillars)")
         return x * m, m * observed, c
+
+
+# a ray is taken as seeing through a cell up to this far short of its return (the return's own
+# object may reach that far towards the sensor)
+FREE_STOP = 0.6
+
+
+def free_space(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor, transforms: torch.Tensor, rows: int,
+               size: tuple[int, int], bev_range, z_band) -> torch.Tensor:
+    """Fr_j: 1 where a ray of agent j's LiDAR crossed the cell at car height on its way to a return,
+    on the ego's (rows, 1, H, W) map over ``bev_range`` (x0, y0, x1, y1): space seen to be empty,
+    where O_j (``measured_observability``) cannot tell empty ground far from the sensor from a
+    shadow (free-space ray casting, as visibility-aware detectors use it).
+
+    One ray per pillar, to its lowest return (the ground where there is one): ``pillars`` (P, T, 4)
+    in each agent's own frame with ``counts`` (P,) and ``coords`` (P, 3) (row, iy, ix);
+    ``transforms`` (rows, 4, 4) T(agent -> ego), the sensor at each agent frame's origin. The ray is
+    sampled at most one cell apart between where it enters and leaves the ego-frame height band
+    ``z_band`` (low, high), stopping ``FREE_STOP`` metres short of its return (a flat world: the
+    band is taken in the ego frame, as ``post.evidence_z`` is)."""
+    h, w = (int(v) for v in size)
+    out = torch.zeros(rows * h * w, device=pillars.device)
+    if not len(pillars):
+        return out.view(rows, 1, h, w)
+    valid = torch.arange(pillars.shape[1], device=pillars.device)[None] < counts[:, None]
+    lowest = pillars[..., 2].float().masked_fill(~valid, float("inf")).argmin(dim=1)
+    p = pillars[torch.arange(len(pillars), device=pillars.device), lowest, :3].float()
+    row = coords[:, 0].long()
+    t = transforms.float()[row]
+    origin = t[:, :3, 3]
+    d = torch.einsum("pij,pj->pi", t[:, :3, :3], p)  # the ray: origin + s d, s in [0, 1]
+    reach = d[:, :2].norm(dim=1)
+    s_end = (1.0 - FREE_STOP / reach.clamp(min=1e-6)).clamp(min=0.0)
+    low, high = float(z_band[0]), float(z_band[1])
+    flat = d[:, 2].abs() < 1e-6
+    dz = torch.where(flat, torch.ones_like(d[:, 2]), d[:, 2])
+    sa, sb = (low - origin[:, 2]) / dz, (high - origin[:, 2]) / dz
+    s0, s1 = torch.minimum(sa, sb).clamp(min=0.0), torch.maximum(sa, sb)
+    level = (origin[:, 2] >= low) & (origin[:, 2] <= high)  # a level ray stays in the band or out of it
+    s0 = torch.where(flat, torch.where(level, 0.0, 1.0), s0)
+    s1 = torch.minimum(torch.where(flat, torch.where(level, 1.0, 0.0), s1), s_end)
+    x0, y0, x1, y1 = (float(v) for v in bev_range)
+    cw, ch = (x1 - x0) / w, (y1 - y0) / h
+    n = torch.ceil((s1 - s0).clamp(min=0.0) * reach / min(cw, ch)).long()
+    k = int(n.max()) if len(n) else 0
+    if k == 0:
+        return out.view(rows, 1, h, w)
+    steps = torch.arange(k, device=p.device, dtype=torch.float32)[None]
+    s = s0[:, None] + (steps + 0.5) / n.clamp(min=1)[:, None] * (s1 - s0)[:, None]
+    ix = torch.floor((origin[:, 0:1] + s * d[:, 0:1] - x0) / cw).long()
+    iy = torch.floor((origin[:, 1:2] + s * d[:, 1:2] - y0) / ch).long()
+    ok = (steps < n[:, None]) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    out[(row[:, None] * (h * w) + iy * w + ix)[ok]] = 1.0
+    return out.view(rows, 1, h, w)

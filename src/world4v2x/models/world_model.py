@@ -29,7 +29,7 @@ from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
 from .heads import BEVGrid, CenterPointHead, heatmap_branch
 from .memory import TemporalConsistencyEncoder
-from .observability import SpatialObservabilityMask, measured_observability
+from .observability import SpatialObservabilityMask, free_space, measured_observability
 from .outputs import ModelOutput, WorldState
 from .refine import DDIMScheduler, build_denoiser
 
@@ -87,13 +87,14 @@ class World4V2X(nn.Module):
         self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size,
                                             enabled=m.som.enabled, measured=m.som.measured)
         self.measured_dilation = m.som.measured_dilation
+        self.free_z = tuple(float(v) for v in m.tce.free_z)
         self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
         self.fusion = build_fusion(m.fusion, ch)
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
                                        gru_layers=m.tce.gru_layers, observed_gates=m.tce.observed_gates,
-                                       observed_prior=m.tce.observed_prior)
+                                       observed_prior=m.tce.observed_prior, free_space=m.tce.free_space)
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels
@@ -183,6 +184,11 @@ class World4V2X(nn.Module):
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
             xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32, observed=observed)
+        observed = comm.observed
+        if gates_read and self.tce.free_space:
+            # where the agents' rays saw empty space (model.tce.free_space), ray-cast in the ego frame
+            with self.timer("som"):
+                observed = torch.cat([observed, self.seen_free(batch, rows, x)], dim=1)
         ctx = None
         if getattr(self.fusion, "uses_context", False):
             ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
@@ -192,7 +198,7 @@ class World4V2X(nn.Module):
         x_hat, m_hat, belief, hidden, f, maps, denoise_loss = self.aggregate_and_refine(
             xw, mw, valid, batch.record_len, state.hidden if self.tce is not None else None,
             state.recon if self.tce is not None else None, batch.seeds, fp32, ctx,
-            observed=comm.observed)
+            observed=observed)
         new_state = None
         if self.stateful:
             hist, hvalid = state.history, state.history_valid
@@ -214,6 +220,13 @@ class World4V2X(nn.Module):
         ``model.tce.observed_gates``)."""
         return measured_observability(coords, rows, (self.encoder.ny, self.encoder.nx), x.shape[-2:],
                                       self.measured_dilation)
+
+    def seen_free(self, batch: CoopBatch, rows: int, x: torch.Tensor) -> torch.Tensor:
+        """Each agent's free space Fr_j on the ego's map (rows, 1, H, W) (``model.tce.free_space``),
+        its rays taken into the ego frame with the transform the ego has for it."""
+        t = torch.cat([batch.pairwise_t[b, :k, 0] for b, k in enumerate(batch.record_len.tolist())])
+        return free_space(batch.pillars, batch.pillar_counts, batch.pillar_coords, t, rows, x.shape[-2:],
+                          self.bev_range, self.free_z)
 
     def apply_som(self, x: torch.Tensor, coords: torch.Tensor, rows: int, observed: torch.Tensor | None = None):
         """SOM on the (rows, D, H, W) maps, given the rows' pillars ``coords`` (P, 3) for the
@@ -246,6 +259,8 @@ class World4V2X(nn.Module):
         with self.timer("tce"):
             if self.tce is not None:
                 o_hat = self._max_mask(observed, valid, record_len) if observed is not None else None
+                if o_hat is not None and o_hat.shape[1] == 2:  # [O^, Fr^]: seen empty where no return lies
+                    o_hat = torch.cat([o_hat[:, :1], o_hat[:, 1:] * (1.0 - o_hat[:, :1])], dim=1)
                 belief, hidden = self.tce(hidden, x_hat, recon, o_hat)
                 belief, hidden = belief.float(), [hl.float() for hl in hidden]
             else:
