@@ -10,7 +10,8 @@ state), M^ (the observability that mixes CDR's two predictions, eq. 7), |F| (the
 head sees, fed to the next frame's Phi unless ``model.tce.feedback`` feeds X^) and the heatmap
 score (the best of the 3 x 3 cells around the cell), and O^ (the measured observability the
 memory's gates read, with `model.tce.observed_gates` only; beside it Fr^, the free space they read with
-`model.tce.free_space`); the same at 20 random cells per frame at
+`model.tce.free_space`, and R^, where a car-height return lay lately and nobody sees now, with
+`model.tce.evidence_frames`); the same at 20 random cells per frame at
 least 5 m from every vehicle ("empty ground"). Parked: the world state's speed under 1 km/h.
 Beside the medians, each vehicle group's recall@0.5: the share of its vehicles matched at IoU 0.5
 by the boxes evaluation reports (the checkpoint's post-processing, its evidence gate included;
@@ -38,6 +39,7 @@ from world4v2x.eval.ap import match_frame
 MAPS = ("heat", "|X^|", "|h|", "g", "|H|", "M^", "|F|")
 OBSERVED = "O^"  # read beside them where the memory's gates read it (model.tce.observed_gates)
 FREE = "Fr^"  # and the free space beside it (model.tce.free_space)
+RECENT = "R^"  # and where a car-high return lay lately and nobody sees now (model.tce.evidence_frames)
 
 
 def cell_values(maps: dict, lidar_range, x: float, y: float) -> list | None:
@@ -62,7 +64,8 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
     base = CoopDataset(cfg.data, wild, split)
     vis, occ = GT_CLASSES.index("visible"), GT_CLASSES.index("occluded_recent")
     r = cfg.data.lidar_range
-    names = MAPS + ((OBSERVED,) if cfg.model.tce.observed_gates else ()) + ((FREE,) if cfg.model.tce.free_space else ())
+    names = MAPS + ((OBSERVED,) if cfg.model.tce.observed_gates else ()) + ((FREE,) if cfg.model.tce.free_space else ()) \
+        + ((RECENT,) if cfg.model.tce.evidence_frames else ())
     groups: dict[str, list] = {}
     seen = {}  # Phi's gate of the frame, caught where the model computes it
     worlds = {}
@@ -83,6 +86,8 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
             maps[OBSERVED] = seen[OBSERVED][0, 0]
         if FREE in names:
             maps[FREE] = seen[OBSERVED][0, 1]
+        if RECENT in names:
+            maps[RECENT] = seen[OBSERVED][0, -1]
         maps = {k: v.float().cpu().numpy() for k, v in maps.items()}
         now = world["frames"][scn.stems[fin.frame]]
         bins = age_bin_index(fin.gt_age)
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("overrides", nargs="*", help="key=value, as eval takes them (post.evidence_frames=20)")
     a = ap.parse_args(argv)
     res = probe(a.checkpoint, a.data, a.split, a.scenarios, a.setting, a.overrides)
-    names = [k for k in MAPS + (OBSERVED, FREE) if k in next(iter(res.values()), {})]
+    names = [k for k in MAPS + (OBSERVED, FREE, RECENT) if k in next(iter(res.values()), {})]
     print(f"{'group (medians at the centre cell)':40s} {'n':>5s} " + " ".join(f"{k:>6s}" for k in names) + "  recall@0.5")
     for k, v in res.items():
         rec = f"  {100 * v['recall@0.5']:9.1f} %" if "recall@0.5" in v else ""

@@ -12,7 +12,7 @@ from world4v2x.eval import frame_bytes
 from world4v2x.models import build_model
 from world4v2x.models.encoder import scatter_to_bev
 from world4v2x.models.heads import BEVGrid, build_targets, decode_boxes, draw_gaussian, gaussian_radius
-from world4v2x.models.observability import free_space, measured_observability, normalise_and_scale
+from world4v2x.models.observability import car_height_hits, free_space, measured_observability, normalise_and_scale
 from world4v2x.models.refine import DDIMScheduler
 
 
@@ -619,5 +619,66 @@ def test_free_space_gates_forget_where_rays_see_empty_and_hold_where_nobody_sees
     assert 0 < float(seen_free.mean()) < 1 and float(((hit + seen_free) == 0).float().mean()) > 0  # some unknown left
     with pytest.raises(ConfigError, match="model.tce.free_space needs model.tce.observed_gates"):
         load_config("tiny", ["model.tce.free_space=true"])
-    with pytest.raises(ConfigError, match="model.tce.free_z must be"):
-        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.free_space=true", "model.tce.free_z=[-0.5,-1.6]"])
+    with pytest.raises(ConfigError, match="model.tce.car_z must be"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.free_space=true", "model.tce.car_z=[-0.5,-1.6]"])
+
+
+def test_evidence_gates_hold_where_a_car_high_return_lay_lately_and_nobody_sees_now(tiny_cfg, clip_steps):
+    """``model.tce.evidence_frames`` K: the car-height returns of the member agents (ego-frame
+    band, each agent's points taken into the ego frame) are remembered in the world state, 1 in
+    their frame and 1/K less each frame after; the gates read R^ = that memory (1 - O^), and
+    ``observed_prior`` p puts its offset on R^ alone. Zero-started, the model computes as the
+    paper's."""
+    from world4v2x.models.memory import observed_gate
+    from world4v2x.models.outputs import WorldState
+
+    bev, size, band = (-51.2, -25.6, 51.2, 25.6), (64, 128), (-1.6, -0.5)
+    pil = torch.zeros(2, 3, 4)
+    pil[0, 0] = torch.tensor([10.0, 0.1, -1.0, 0.0])  # car height
+    pil[0, 1] = torch.tensor([12.0, 0.1, -1.9, 0.0])  # the ground: below the band
+    pil[0, 2] = torch.tensor([14.0, 0.1, -1.0, 0.0])  # beyond the pillar's count: padding
+    pil[1, 0] = torch.tensor([5.0, 0.1, -3.6, 0.0])  # a roadside unit's return, 2.6 m lower in its frame
+    t = torch.eye(4).repeat(2, 1, 1)
+    t[1, :3, 3] = torch.tensor([0.0, 10.0, 2.6])
+    hits = car_height_hits(pil, torch.tensor([2, 1]), torch.tensor([[0, 0, 0], [1, 0, 0]]), t, 2, size, bev, band)
+
+    def at(row, x, y):
+        return float(hits[row, 0, int((y + 25.6) / 0.8), int((x + 51.2) / 0.8)])
+
+    assert (at(0, 10.0, 0.1), at(0, 12.0, 0.1), at(0, 14.0, 0.1), at(1, 5.0, 10.1)) == (1.0, 0.0, 0.0, 1.0)
+    assert float(hits.sum()) == 2.0
+
+    p = 2.0
+    conv = observed_gate(3, [p] * 3, free=True, recent=True)
+    maps = torch.zeros(1, 3, 3, 3)
+    with torch.no_grad():
+        offsets = []
+        for ch in (None, 0, 1, 2):  # unknown, hit, seen empty, where a car was
+            maps.zero_()
+            if ch is not None:
+                maps[:, ch] = 1.0
+            offsets.append(conv(maps)[0, :, 1, 1])
+    for got, want in zip(offsets, (0.0, 0.0, -p, p)):
+        torch.testing.assert_close(got, torch.full((3,), want))
+
+    k = 4
+    paper, gated, _, seen = _gated_from_paper(tiny_cfg, [f"model.tce.evidence_frames={k}"])
+    b0, b1 = clip_steps[0], clip_steps[1]
+    with torch.no_grad():
+        p0, g0 = paper(b0), gated(b0)
+        p1, g1 = paper(b1, p0.state), gated(b1, g0.state)
+    torch.testing.assert_close(g1.maps["heatmap"], p1.maps["heatmap"])
+    assert seen[0].shape == (b0.batch_size, 2, *g0.x_hat.shape[-2:])
+    assert float(seen[0][:, 1].abs().max()) == 0.0  # a fresh memory has seen nothing car-high before
+    e0 = g0.state.evidence
+    assert set(e0.unique().tolist()) == {0.0, 1.0} and 0 < float(e0.mean()) < 1
+    r1 = seen[1][:, 1]
+    assert 0 < float(r1.max()) <= 1 - 1 / k + 1e-5  # the earlier frame's returns, 1/K older
+    assert float(r1[seen[1][:, 0] == 1].abs().max()) == 0.0  # nothing is "where a car was" where a return lies now
+    assert float(g1.state.evidence.max()) == 1.0 and float(g1.state.evidence.min()) >= 0.0
+    back = WorldState.from_dict(g1.state.to_dict())
+    torch.testing.assert_close(back.evidence, g1.state.evidence)
+    with pytest.raises(ConfigError, match="model.tce.evidence_frames needs model.tce.observed_gates"):
+        load_config("tiny", ["model.tce.evidence_frames=20"])
+    with pytest.raises(ConfigError, match="model.tce.evidence_frames: expected a whole number"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=-1"])

@@ -141,14 +141,23 @@ class TCEConfig:
     # direction and lets training undo it
     observed_prior: float = 0.0
     # with observed_gates, the gates also read where the agents' rays saw empty space: Fr^, the
-    # cells a LiDAR ray crossed at car height (ego-frame z within free_z) on its way to a return
+    # cells a LiDAR ray crossed at car height (ego-frame z within car_z) on its way to a return
     # and no return lies in (one ray per pillar, ray-cast in the ego frame with the transmitted
     # poses). O^ alone is 0 on empty ground far from a sensor as in a shadow; with Fr^ a cell is
     # hit, seen empty or unknown. With observed_prior p, a cell seen empty starts with the
     # opposite offset: Phi's gate p lower (the observation replaces the memory), the update gates
     # p higher
     free_space: bool = False
-    free_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
+    # with observed_gates, K > 0: the gates also read where a car was, R^ = E^ (1 - O^): E^ the
+    # memory of car-height returns (ego-frame z within car_z) of the member agents, 1 in the frame
+    # of the return and less by 1/K each frame after it (warped with the ego motion, carried in
+    # the world state), so R^ is high where something car-high stood within the last K frames and
+    # nobody sees now (a car gone behind a bus) and 0 inside a building or in a shadow nothing
+    # stood in. With observed_prior p the prior's offset sits on R^ instead of on every unobserved
+    # cell: Phi's gate +p R^ (more history), the update gates -p R^ (more state kept)
+    evidence_frames: int = 0
+    # the car-height band of free_space and evidence_frames (ego-frame metres; the evidence gate's)
+    car_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
 
 
 @dataclass
@@ -414,9 +423,15 @@ class Config:
         if self.model.tce.free_space and not self.model.tce.observed_gates:
             raise ConfigError(f"{where}: model.tce.free_space needs model.tce.observed_gates: true (the free space "
                               "enters the gates through their observability convolutions)")
-        fz = self.model.tce.free_z
+        if self.model.tce.evidence_frames and not self.model.tce.observed_gates:
+            raise ConfigError(f"{where}: model.tce.evidence_frames needs model.tce.observed_gates: true (where a car "
+                              "was enters the gates through their observability convolutions)")
+        if not isinstance(self.model.tce.evidence_frames, int) or self.model.tce.evidence_frames < 0:
+            raise ConfigError(f"{where}: model.tce.evidence_frames: expected a whole number of frames >= 0, "
+                              f"got {self.model.tce.evidence_frames!r}")
+        fz = self.model.tce.car_z
         if len(fz) != 2 or not all(math.isfinite(float(v)) for v in fz) or not float(fz[0]) < float(fz[1]):
-            raise ConfigError(f"{where}: model.tce.free_z must be [low, high] with low < high (ego-frame metres, "
+            raise ConfigError(f"{where}: model.tce.car_z must be [low, high] with low < high (ego-frame metres, "
                               f"the car-height band), got {fz}")
         if not math.isfinite(self.model.tce.observed_prior) or self.model.tce.observed_prior < 0:
             raise ConfigError(f"{where}: model.tce.observed_prior: expected a finite number >= 0 (a logit offset), "

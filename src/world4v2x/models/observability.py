@@ -120,3 +120,24 @@ def free_space(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor
     ok = (steps < n[:, None]) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     out[(row[:, None] * (h * w) + iy * w + ix)[ok]] = 1.0
     return out.view(rows, 1, h, w)
+
+
+def car_height_hits(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor, transforms: torch.Tensor,
+                    rows: int, size: tuple[int, int], bev_range, z_band) -> torch.Tensor:
+    """C_j: 1 in the cells of the ego's (rows, 1, H, W) map over ``bev_range`` holding a return of
+    agent j at car height (ego-frame z within ``z_band``), its points taken into the ego frame with
+    ``transforms`` (rows, 4, 4) (what ``eval/evidence.py`` gathers, on the model's grid)."""
+    h, w = (int(v) for v in size)
+    out = torch.zeros(rows * h * w, device=pillars.device)
+    if not len(pillars):
+        return out.view(rows, 1, h, w)
+    valid = torch.arange(pillars.shape[1], device=pillars.device)[None] < counts[:, None]
+    row = coords[:, 0].long()[:, None].expand(-1, pillars.shape[1])[valid]
+    t = transforms.float()[row]
+    p = torch.einsum("pij,pj->pi", t[:, :3, :3], pillars[..., :3].float()[valid]) + t[:, :3, 3]
+    x0, y0, x1, y1 = (float(v) for v in bev_range)
+    ix = torch.floor((p[:, 0] - x0) / ((x1 - x0) / w)).long()
+    iy = torch.floor((p[:, 1] - y0) / ((y1 - y0) / h)).long()
+    ok = (p[:, 2] >= float(z_band[0])) & (p[:, 2] <= float(z_band[1])) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    out[(row * (h * w) + iy * w + ix)[ok]] = 1.0
+    return out.view(rows, 1, h, w)

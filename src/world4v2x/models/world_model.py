@@ -29,7 +29,7 @@ from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
 from .heads import BEVGrid, CenterPointHead, heatmap_branch
 from .memory import TemporalConsistencyEncoder
-from .observability import SpatialObservabilityMask, free_space, measured_observability
+from .observability import SpatialObservabilityMask, car_height_hits, free_space, measured_observability
 from .outputs import ModelOutput, WorldState
 from .refine import DDIMScheduler, build_denoiser
 
@@ -87,14 +87,16 @@ class World4V2X(nn.Module):
         self.som = SpatialObservabilityMask(channels=ch, m_min=m.som.m_min, kernel_size=m.som.kernel_size,
                                             enabled=m.som.enabled, measured=m.som.measured)
         self.measured_dilation = m.som.measured_dilation
-        self.free_z = tuple(float(v) for v in m.tce.free_z)
+        self.car_z = tuple(float(v) for v in m.tce.car_z)
+        self.evidence_frames = int(m.tce.evidence_frames) if m.tce.enabled and m.tce.observed_gates else 0
         self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
         self.fusion = build_fusion(m.fusion, ch)
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
         self.tce = (
             TemporalConsistencyEncoder(feat_channels=ch, hidden_channels=m.tce.hidden_channels, phi_layers=m.tce.phi_layers,
                                        gru_layers=m.tce.gru_layers, observed_gates=m.tce.observed_gates,
-                                       observed_prior=m.tce.observed_prior, free_space=m.tce.free_space)
+                                       observed_prior=m.tce.observed_prior, free_space=m.tce.free_space,
+                                       recent=m.tce.evidence_frames > 0)
             if m.tce.enabled else None
         )
         self.cond_channels = m.tce.hidden_channels
@@ -184,11 +186,21 @@ class World4V2X(nn.Module):
         # 3. communication: what each agent sends, warped into the ego frame with T(j -> ego)
         with self.timer("communication"):
             xw, mw, valid, comm = self.communicate(x, m, batch, state, fp32, observed=observed)
-        observed = comm.observed
-        if gates_read and self.tce.free_space:
-            # where the agents' rays saw empty space (model.tce.free_space), ray-cast in the ego frame
+        observed, recent, evidence = comm.observed, None, None
+        if gates_read and (self.tce.free_space or self.evidence_frames):
             with self.timer("som"):
-                observed = torch.cat([observed, self.seen_free(batch, rows, x)], dim=1)
+                t = self._row_transforms(batch)
+                if self.tce.free_space:  # where the agents' rays saw empty space, ray-cast in the ego frame
+                    observed = torch.cat([observed, free_space(batch.pillars, batch.pillar_counts, batch.pillar_coords,
+                                                               t, rows, x.shape[-2:], self.bev_range, self.car_z)], dim=1)
+                if self.evidence_frames:  # E^: car-height returns now, and those of earlier frames less 1/K per frame
+                    hits = car_height_hits(batch.pillars, batch.pillar_counts, batch.pillar_coords, t, rows,
+                                           x.shape[-2:], self.bev_range, self.car_z)
+                    if self.measured_dilation > 0:  # as O_j: the cells next to a return too
+                        k = 2 * self.measured_dilation + 1
+                        hits = torch.nn.functional.max_pool2d(hits, k, stride=1, padding=self.measured_dilation)
+                    recent = (state.evidence - 1.0 / self.evidence_frames).clamp(min=0.0)
+                    evidence = torch.maximum(self._max_mask(hits, valid, batch.record_len), recent)
         ctx = None
         if getattr(self.fusion, "uses_context", False):
             ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
@@ -198,7 +210,7 @@ class World4V2X(nn.Module):
         x_hat, m_hat, belief, hidden, f, maps, denoise_loss = self.aggregate_and_refine(
             xw, mw, valid, batch.record_len, state.hidden if self.tce is not None else None,
             state.recon if self.tce is not None else None, batch.seeds, fp32, ctx,
-            observed=observed)
+            observed=observed, recent=recent)
         new_state = None
         if self.stateful:
             hist, hvalid = state.history, state.history_valid
@@ -207,7 +219,7 @@ class World4V2X(nn.Module):
                 hvalid = torch.cat([torch.ones_like(hvalid[:, :1]), hvalid[:, :-1]], dim=1)
             carried = self.fed_back(x_hat, f) if self.tce is not None else None
             new_state = WorldState(hidden, carried, state.keys, hist, hvalid,
-                                   comm.memory if comm.memory is not None else state.memory)
+                                   comm.memory if comm.memory is not None else state.memory, evidence)
         current = None
         if self.current_head is not None:
             with self.timer("current head"):
@@ -221,12 +233,10 @@ class World4V2X(nn.Module):
         return measured_observability(coords, rows, (self.encoder.ny, self.encoder.nx), x.shape[-2:],
                                       self.measured_dilation)
 
-    def seen_free(self, batch: CoopBatch, rows: int, x: torch.Tensor) -> torch.Tensor:
-        """Each agent's free space Fr_j on the ego's map (rows, 1, H, W) (``model.tce.free_space``),
-        its rays taken into the ego frame with the transform the ego has for it."""
-        t = torch.cat([batch.pairwise_t[b, :k, 0] for b, k in enumerate(batch.record_len.tolist())])
-        return free_space(batch.pillars, batch.pillar_counts, batch.pillar_coords, t, rows, x.shape[-2:],
-                          self.bev_range, self.free_z)
+    @staticmethod
+    def _row_transforms(batch: CoopBatch) -> torch.Tensor:
+        """(rows, 4, 4) T(agent -> ego) of every stacked agent: the transform the ego has for it."""
+        return torch.cat([batch.pairwise_t[b, :k, 0] for b, k in enumerate(batch.record_len.tolist())])
 
     def apply_som(self, x: torch.Tensor, coords: torch.Tensor, rows: int, observed: torch.Tensor | None = None):
         """SOM on the (rows, D, H, W) maps, given the rows' pillars ``coords`` (P, 3) for the
@@ -241,12 +251,14 @@ class World4V2X(nn.Module):
         or the aggregated X^(t)."""
         return f if self.feedback == "refined" else x_hat
 
-    def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None, observed=None):
+    def aggregate_and_refine(self, xw, mw, valid, record_len, hidden, recon, seeds, fp32, ctx=None, observed=None,
+                             recent=None):
         """Steps 4-7 on the maps in the ego frame: aggregation (X^, M^, U^), TCE on the warped
         memory (``hidden``, ``recon``; None without TCE), CDR and the head. ``record_len`` None:
         all rows are one sample's agents (the exported ego graph). ``observed``: the agents'
-        measured observability in the ego frame (rows, 1, H, W), which ``model.tce.observed_gates``
-        needs. Returns (x_hat, m_hat, belief, new hidden, F(t), head maps, denoising loss or None)."""
+        measured observability in the ego frame (rows, C, H, W), which ``model.tce.observed_gates``
+        needs (C = 2 with ``model.tce.free_space``: O_j, Fr_j); ``recent``: (B, 1, H, W) E^ of the
+        earlier frames (``model.tce.evidence_frames``), entering the gates as R^ = recent (1 - O^). Returns (x_hat, m_hat, belief, new hidden, F(t), head maps, denoising loss or None)."""
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
         with self.timer("fusion"):
             if ctx is not None:
@@ -261,6 +273,8 @@ class World4V2X(nn.Module):
                 o_hat = self._max_mask(observed, valid, record_len) if observed is not None else None
                 if o_hat is not None and o_hat.shape[1] == 2:  # [O^, Fr^]: seen empty where no return lies
                     o_hat = torch.cat([o_hat[:, :1], o_hat[:, 1:] * (1.0 - o_hat[:, :1])], dim=1)
+                if recent is not None:  # R^: where something car-high stood lately and nobody sees now
+                    o_hat = torch.cat([o_hat, recent * (1.0 - o_hat[:, :1])], dim=1)
                 belief, hidden = self.tce(hidden, x_hat, recon, o_hat)
                 belief, hidden = belief.float(), [hl.float() for hl in hidden]
             else:
@@ -300,7 +314,7 @@ class World4V2X(nn.Module):
             res = self.comm(x, m, is_ego, ctx)
             x, m = res.x.float(), res.m.float()
         n = batch.record_len.tolist()
-        t = torch.cat([batch.pairwise_t[b, :k, 0] for b, k in enumerate(n)])  # (rows, 4, 4): j -> ego
+        t = self._row_transforms(batch)  # (rows, 4, 4): j -> ego
         valid = torch.ones((rows, 1, *x.shape[-2:]), dtype=torch.bool, device=x.device)
         spatial = [k for k, v in (res.aux.items() if res is not None else ())
                    if torch.is_tensor(v) and v.dim() == 4 and v.shape[0] == rows]
@@ -360,7 +374,8 @@ class World4V2X(nn.Module):
             recon = x.new_zeros((b, d, h, w)) if self.tce is not None else None
             history = [x.new_zeros((b, d, h, w)) for _ in range(k)]
             hvalid = torch.zeros((b, k), dtype=torch.bool, device=x.device)
-            return WorldState(hidden, recon, keys, history, hvalid, [{} for _ in range(b)])
+            evidence = x.new_zeros((b, 1, h, w)) if self.evidence_frames else None
+            return WorldState(hidden, recon, keys, history, hvalid, [{} for _ in range(b)], evidence)
         reset = batch.scenario_start.to(x.device).clone()
         for i, key in enumerate(keys):
             if state.keys[i] != key:
@@ -385,7 +400,10 @@ class World4V2X(nn.Module):
                 ids = list(mem)
                 moved = warp_bev(torch.stack([mem[a] for a in ids]), motion[i:i + 1].expand(len(ids), 4, 4), self.bev_range)
                 memory.append(dict(zip(ids, moved)))
-        return WorldState(hidden, recon, keys, history, hvalid, memory)
+        evidence = None
+        if self.evidence_frames:
+            evidence = move(state.evidence) if state.evidence is not None else x.new_zeros((b, 1, h, w))
+        return WorldState(hidden, recon, keys, history, hvalid, memory, evidence)
 
     def refine(self, x_hat, cond, m_hat, u_hat, seeds, fp32=None):
         """CDR. Training: s ~ U{1..S}, global RNG noise. Inference: s = S, noise seeded per (scene,

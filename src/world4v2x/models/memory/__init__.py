@@ -8,17 +8,21 @@ import torch.nn as nn
 from ...precision import compute_dtype
 
 
-def observed_gate(channels: int, prior: list[float] | None = None, free: bool = False) -> nn.Conv2d:
-    """A 3x3 convolution from the measured observability to a gate's logits: O^ (1 channel), or
-    with ``free`` [O^, Fr^] (``model.tce.free_space``: Fr^ the cells seen to be empty, 0 where O^ is 1).
+def observed_gate(channels: int, prior: list[float] | None = None, free: bool = False, recent: bool = False) -> nn.Conv2d:
+    """A 3x3 convolution from the measured observability to a gate's logits: O^ (1 channel), then
+    Fr^ with ``free`` (``model.tce.free_space``: the cells seen to be empty, 0 where O^ is 1), then
+    R^ with ``recent`` (``model.tce.evidence_frames``: where something car-high stood lately and
+    nobody sees now).
 
     Zero-initialised (``prior`` None): a model given it starts as the one without it
-    (``model.tce.observed_gates``). ``prior``: per output channel, the logit offset the gate starts
-    with at a cell no agent observes (O^ = 0, Fr^ = 0): bias ``prior`` and centre weight ``-prior`` on
-    O^ (the other taps 0), so an observed cell (O^ = 1) starts as without it
-    (``model.tce.observed_prior``); with ``free`` also centre weight ``-2 prior`` on Fr^, so a cell
-    seen empty starts with the opposite offset, ``-prior``."""
-    conv = nn.Conv2d(2 if free else 1, channels, 3, padding=1)
+    (``model.tce.observed_gates``). ``prior``: per output channel, an offset the gate starts with
+    (``model.tce.observed_prior``; only centre taps and the bias, the other taps 0). Without
+    ``recent``, at a cell no agent observes (O^ = 0, Fr^ = 0): bias ``prior`` and centre weight
+    ``-prior`` on O^, so an observed cell (O^ = 1) starts as without it; with ``free`` also centre
+    weight ``-2 prior`` on Fr^, so a cell seen empty starts with the opposite offset, ``-prior``.
+    With ``recent``, the offset sits on R^ alone: centre weight ``prior`` on R^, bias and O^ 0, and
+    with ``free`` ``-prior`` on Fr^ (a cell seen empty starts with the opposite offset here too)."""
+    conv = nn.Conv2d(1 + int(free) + int(recent), channels, 3, padding=1)
     nn.init.zeros_(conv.weight)
     nn.init.zeros_(conv.bias)
     if prior is not None:
@@ -26,10 +30,15 @@ def observed_gate(channels: int, prior: list[float] | None = None, free: bool = 
             raise ValueError(f"observed_gate: {len(prior)} prior offsets for {channels} gate channels")
         with torch.no_grad():
             offset = torch.tensor(prior, dtype=conv.bias.dtype)
-            conv.bias.copy_(offset)
-            conv.weight[:, 0, 1, 1] = -offset
-            if free:
-                conv.weight[:, 1, 1, 1] = -2.0 * offset
+            if recent:
+                conv.weight[:, -1, 1, 1] = offset
+                if free:
+                    conv.weight[:, 1, 1, 1] = -offset
+            else:
+                conv.bias.copy_(offset)
+                conv.weight[:, 0, 1, 1] = -offset
+                if free:
+                    conv.weight[:, 1, 1, 1] = -2.0 * offset
     return conv
 
 
@@ -43,13 +52,13 @@ class ConvGRUCell(nn.Module):
     the gates also read Fr^, and where it is 1 the update gate starts p higher (the state replaced)."""
 
     def __init__(self, *, in_channels: int, hidden_channels: int, kernel_size: int = 3, observed_gates: bool = False,
-                 observed_prior: float = 0.0, free_space: bool = False):
+                 observed_prior: float = 0.0, free_space: bool = False, recent: bool = False):
         super().__init__()
         p = kernel_size // 2
         self.gates = nn.Conv2d(in_channels + hidden_channels, 2 * hidden_channels, kernel_size, padding=p)
         self.cand = nn.Conv2d(in_channels + hidden_channels, hidden_channels, kernel_size, padding=p)
         prior = [-observed_prior] * hidden_channels + [0.0] * hidden_channels if observed_prior else None
-        self.gates_observed = observed_gate(2 * hidden_channels, prior, free_space) if observed_gates else None
+        self.gates_observed = observed_gate(2 * hidden_channels, prior, free_space, recent) if observed_gates else None
 
     def forward(self, x: torch.Tensor, h: torch.Tensor, observed: torch.Tensor | None = None) -> torch.Tensor:
         logits = self.gates(torch.cat([x, h], 1))
@@ -79,7 +88,7 @@ class ConsistencyOperator(nn.Module):
     """
 
     def __init__(self, *, feat_channels: int, hidden_channels: int, layers: int = 2, observed_gates: bool = False,
-                 observed_prior: float = 0.0, free_space: bool = False):
+                 observed_prior: float = 0.0, free_space: bool = False, recent: bool = False):
         super().__init__()
         cin = hidden_channels + 2 * feat_channels
         convs = []
@@ -90,7 +99,7 @@ class ConsistencyOperator(nn.Module):
         self.gate = nn.Conv2d(cin, hidden_channels, 3, padding=1)
         self.proj = nn.Conv2d(feat_channels, hidden_channels, 1)
         prior = [observed_prior] * hidden_channels if observed_prior else None
-        self.gate_observed = observed_gate(hidden_channels, prior, free_space) if observed_gates else None
+        self.gate_observed = observed_gate(hidden_channels, prior, free_space, recent) if observed_gates else None
 
     def forward(self, hidden: torch.Tensor, x_hat: torch.Tensor, recon: torch.Tensor,
                 observed: torch.Tensor | None = None) -> torch.Tensor:
@@ -116,21 +125,25 @@ class TemporalConsistencyEncoder(nn.Module):
     Returns (h, new hidden list). The caller has already warped the state by the ego motion.
     ``observed_gates``: every gate (Phi's and the GRUs') also reads ``observed``, the measured
     observability O^ = max_j O_j in the ego frame (B, 1, H, W), which ``forward`` then needs;
-    ``free_space``: (B, 2, H, W), [O^, Fr^] with Fr^ the free space seen by no hit (``observed_gate``).
+    ``free_space``: [O^, Fr^] with Fr^ the free space seen by no hit, ``recent``: then R^ (where a car
+    was and nobody sees now): (B, 1 + free_space + recent, H, W) (``observed_gate``).
     """
 
     def __init__(self, *, feat_channels: int, hidden_channels: int = 64, phi_layers: int = 2, gru_layers: int = 2,
-                 observed_gates: bool = False, observed_prior: float = 0.0, free_space: bool = False):
+                 observed_gates: bool = False, observed_prior: float = 0.0, free_space: bool = False,
+                 recent: bool = False):
         super().__init__()
         self.hidden_channels = hidden_channels
         self.gru_layers = gru_layers
         self.observed_gates = observed_gates
         self.free_space = free_space
+        self.recent = recent
         self.phi = ConsistencyOperator(feat_channels=feat_channels, hidden_channels=hidden_channels, layers=phi_layers,
-                                       observed_gates=observed_gates, observed_prior=observed_prior, free_space=free_space)
+                                       observed_gates=observed_gates, observed_prior=observed_prior, free_space=free_space,
+                                       recent=recent)
         self.grus = nn.ModuleList(
             ConvGRUCell(in_channels=hidden_channels, hidden_channels=hidden_channels, observed_gates=observed_gates,
-                        observed_prior=observed_prior, free_space=free_space)
+                        observed_prior=observed_prior, free_space=free_space, recent=recent)
             for _ in range(gru_layers)
         )
 
