@@ -670,15 +670,28 @@ def test_evidence_gates_hold_where_a_car_high_return_lay_lately_and_nobody_sees_
     torch.testing.assert_close(g1.maps["heatmap"], p1.maps["heatmap"])
     assert seen[0].shape == (b0.batch_size, 2, *g0.x_hat.shape[-2:])
     assert float(seen[0][:, 1].abs().max()) == 0.0  # a fresh memory has seen nothing car-high before
-    e0 = g0.state.evidence
-    assert set(e0.unique().tolist()) == {0.0, 1.0} and 0 < float(e0.mean()) < 1
+    e0, e1 = g0.state.evidence, g1.state.evidence  # per sample (N, 3) [x, y, age]: cell centres
+    assert len(e0) == b0.batch_size and all(len(e) and float(e[:, 2].abs().max()) == 0 for e in e0)
+    for i, (a, b) in enumerate(zip(e0, e1)):  # frame 1 holds frame 0's points, one frame older, moved by the ego
+        m = b1.ego_motion[i].float()
+        old = b[b[:, 2] == 1]
+        torch.testing.assert_close(old[:, :2], a[:, :2] @ m[:2, :2].T + m[:2, 3])
+        assert len(b) > len(old) and set(b[:, 2].tolist()) == {0.0, 1.0}
     r1 = seen[1][:, 1]
-    assert 0 < float(r1.max()) <= 1 - 1 / k + 1e-5  # the earlier frame's returns, 1/K older
+    assert abs(float(r1.max()) - (1 - 1 / k)) < 1e-5  # the earlier frame's returns, 1/K older, not blurred
     assert float(r1[seen[1][:, 0] == 1].abs().max()) == 0.0  # nothing is "where a car was" where a return lies now
-    assert float(g1.state.evidence.max()) == 1.0 and float(g1.state.evidence.min()) >= 0.0
     back = WorldState.from_dict(g1.state.to_dict())
-    torch.testing.assert_close(back.evidence, g1.state.evidence)
+    for a, b in zip(back.evidence, e1):
+        torch.testing.assert_close(a, b)
+    # K frames after its frame, a return is forgotten
+    aged = WorldState(g1.state.hidden, g1.state.recon, g1.state.keys, g1.state.history, g1.state.history_valid,
+                      g1.state.memory, [torch.cat([e[:, :2], e[:, 2:] + k - 1], 1) for e in e1])
+    with torch.no_grad():
+        gated(b1, aged)
+    assert float(seen[-1][:, 1].abs().max()) == 0.0
     with pytest.raises(ConfigError, match="model.tce.evidence_frames needs model.tce.observed_gates"):
         load_config("tiny", ["model.tce.evidence_frames=20"])
     with pytest.raises(ConfigError, match="model.tce.evidence_frames: expected a whole number"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=-1"])
+    with pytest.raises(ConfigError, match="model.tce.evidence_reach: expected a finite distance"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=4", "model.tce.evidence_reach=-1"])

@@ -156,6 +156,10 @@ class TCEConfig:
     # stood in. With observed_prior p the prior's offset sits on R^ instead of on every unobserved
     # cell: Phi's gate +p R^ (more history), the update gates -p R^ (more state kept)
     evidence_frames: int = 0
+    # how far around a remembered return R^ reaches (metres, dilation by whole BEV cells): a car's
+    # returns lie on the sides its agents saw, its centre (where the head's peak is) up to half a
+    # car's length away
+    evidence_reach: float = 1.6
     # the car-height band of free_space and evidence_frames (ego-frame metres; the evidence gate's)
     car_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
 
@@ -306,6 +310,10 @@ class PostConfig:
     # LiDAR return at car height (ego-frame z within evidence_z) within evidence_dilation metres
     # of its footprint during the last evidence_frames frames; 0 frames: off
     evidence_frames: int = 0
+    # how far around a remembered return R^ reaches (metres, dilation by whole BEV cells): a car's
+    # returns lie on the sides its agents saw, its centre (where the head's peak is) up to half a
+    # car's length away
+    evidence_reach: float = 1.6
     evidence_dilation: float = 0.8
     evidence_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
     # and the memory (TCE's hidden state and fed-back map) cleared where the gate finds no
@@ -429,6 +437,9 @@ class Config:
         if not isinstance(self.model.tce.evidence_frames, int) or self.model.tce.evidence_frames < 0:
             raise ConfigError(f"{where}: model.tce.evidence_frames: expected a whole number of frames >= 0, "
                               f"got {self.model.tce.evidence_frames!r}")
+        if not math.isfinite(self.model.tce.evidence_reach) or self.model.tce.evidence_reach < 0:
+            raise ConfigError(f"{where}: model.tce.evidence_reach: expected a finite distance >= 0 (metres), "
+                              f"got {self.model.tce.evidence_reach}")
         fz = self.model.tce.car_z
         if len(fz) != 2 or not all(math.isfinite(float(v)) for v in fz) or not float(fz[0]) < float(fz[1]):
             raise ConfigError(f"{where}: model.tce.car_z must be [low, high] with low < high (ego-frame metres, "

@@ -141,3 +141,38 @@ def car_height_hits(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.T
     ok = (p[:, 2] >= float(z_band[0])) & (p[:, 2] <= float(z_band[1])) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     out[(row * (h * w) + iy * w + ix)[ok]] = 1.0
     return out.view(rows, 1, h, w)
+
+
+def evidence_points(hits: torch.Tensor, bev_range) -> list[torch.Tensor]:
+    """(B, 1, H, W) car-height hits of a frame -> per sample (N, 3) [x, y, age 0]: the centres of
+    the cells holding one, in the ego frame (what ``model.tce.evidence_frames`` remembers: points,
+    moved exactly with the ego motion every frame, so that no resampling blurs them away)."""
+    b, _, h, w = hits.shape
+    x0, y0, x1, y1 = (float(v) for v in bev_range)
+    cw, ch = (x1 - x0) / w, (y1 - y0) / h
+    out = []
+    for i in range(b):
+        iy, ix = torch.nonzero(hits[i, 0] > 0, as_tuple=True)
+        out.append(torch.stack([x0 + (ix.float() + 0.5) * cw, y0 + (iy.float() + 0.5) * ch, torch.zeros_like(ix, dtype=torch.float32)], 1))
+    return out
+
+
+def evidence_map(points: list[torch.Tensor], frames: int, size: tuple[int, int], bev_range, dilation: int = 0) -> torch.Tensor:
+    """Per sample (N, 3) [x, y, age] ego-frame points -> (B, 1, H, W): in each cell the newest
+    point's 1 - age / ``frames`` (0 where none), dilated by ``dilation`` cells (max)."""
+    h, w = (int(v) for v in size)
+    x0, y0, x1, y1 = (float(v) for v in bev_range)
+    device = points[0].device if points else torch.device("cpu")
+    out = torch.zeros(len(points), h * w, device=device)
+    for i, p in enumerate(points):
+        if not len(p):
+            continue
+        ix = torch.floor((p[:, 0] - x0) / ((x1 - x0) / w)).long()
+        iy = torch.floor((p[:, 1] - y0) / ((y1 - y0) / h)).long()
+        ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        value = (1.0 - p[:, 2] / frames).clamp(min=0.0)
+        out[i].scatter_reduce_(0, (iy * w + ix)[ok], value[ok], reduce="amax")
+    out = out.view(len(points), 1, h, w)
+    if dilation > 0:
+        out = F.max_pool2d(out, 2 * dilation + 1, stride=1, padding=dilation)
+    return out

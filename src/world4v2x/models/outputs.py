@@ -15,8 +15,9 @@ class WorldState:
     (scenario, ego) per sample, to reset when either changes; history: the ego's own maps of the
     previous frames, newest first, (B, D, H, W) each, with history_valid (B, K) (fusions with
     ``history_frames``); memory: per sample, agent id -> (D, H, W) the last map received from it
-    (stateful communication, e.g. CoST); evidence: (B, 1, H, W) the memory of car-height returns
-    E^ (``model.tce.evidence_frames``), None otherwise.
+    (stateful communication, e.g. CoST); evidence: per sample (N, 3) [x, y, age in frames] the
+    remembered car-height returns, cell centres in the ego frame (``model.tce.evidence_frames``),
+    None otherwise.
     """
 
     hidden: list
@@ -31,12 +32,13 @@ class WorldState:
         """Plain tensors, lists and dicts (what a ``weights_only`` checkpoint can hold)."""
         return {"hidden": list(self.hidden), "recon": self.recon, "keys": [list(k) for k in self.keys],
                 "history": list(self.history), "history_valid": self.history_valid,
-                "memory": None if self.memory is None else [dict(d) for d in self.memory], "evidence": self.evidence}
+                "memory": None if self.memory is None else [dict(d) for d in self.memory], "evidence": None if self.evidence is None else list(self.evidence)}
 
     @classmethod
     def from_dict(cls, d: dict, device=None) -> "WorldState":
         state = cls(list(d["hidden"]), d["recon"], [tuple(k) for k in d["keys"]], list(d["history"]), d["history_valid"],
-                    None if d["memory"] is None else [dict(m) for m in d["memory"]], d.get("evidence"))
+                    None if d["memory"] is None else [dict(m) for m in d["memory"]],
+                    None if d.get("evidence") is None else list(d["evidence"]))
         return state if device is None else state.map_tensors(lambda t: t.to(device))
 
     def map_tensors(self, fn) -> "WorldState":
@@ -47,7 +49,7 @@ class WorldState:
         return WorldState([fn(h) for h in self.hidden], opt(self.recon), list(self.keys), [fn(h) for h in self.history],
                           opt(self.history_valid),
                           None if self.memory is None else [{k: fn(v) for k, v in d.items()} for d in self.memory],
-                          opt(self.evidence))
+                          None if self.evidence is None else [fn(e) for e in self.evidence])
 
     def detach(self) -> "WorldState":
         return self.map_tensors(lambda t: t.detach())

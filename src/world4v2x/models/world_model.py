@@ -29,7 +29,8 @@ from .encoder import PointPillars
 from .fusion import FusionContext, build_fusion
 from .heads import BEVGrid, CenterPointHead, heatmap_branch
 from .memory import TemporalConsistencyEncoder
-from .observability import SpatialObservabilityMask, car_height_hits, free_space, measured_observability
+from .observability import (SpatialObservabilityMask, car_height_hits, evidence_map, evidence_points, free_space,
+                            measured_observability)
 from .outputs import ModelOutput, WorldState
 from .refine import DDIMScheduler, build_denoiser
 
@@ -89,6 +90,7 @@ class World4V2X(nn.Module):
         self.measured_dilation = m.som.measured_dilation
         self.car_z = tuple(float(v) for v in m.tce.car_z)
         self.evidence_frames = int(m.tce.evidence_frames) if m.tce.enabled and m.tce.observed_gates else 0
+        self.evidence_dilation = int(round(m.tce.evidence_reach / cx))  # cells of the BEV map
         self.comm = build_comm(m.comm, channels=ch, som=m.som.enabled)
         self.fusion = build_fusion(m.fusion, ch)
         self.history_frames = int(getattr(self.fusion, "history_frames", 0))
@@ -193,14 +195,13 @@ class World4V2X(nn.Module):
                 if self.tce.free_space:  # where the agents' rays saw empty space, ray-cast in the ego frame
                     observed = torch.cat([observed, free_space(batch.pillars, batch.pillar_counts, batch.pillar_coords,
                                                                t, rows, x.shape[-2:], self.bev_range, self.car_z)], dim=1)
-                if self.evidence_frames:  # E^: car-height returns now, and those of earlier frames less 1/K per frame
+                if self.evidence_frames:  # E^: the car-height returns of the earlier frames, 1/K less per frame
                     hits = car_height_hits(batch.pillars, batch.pillar_counts, batch.pillar_coords, t, rows,
                                            x.shape[-2:], self.bev_range, self.car_z)
-                    if self.measured_dilation > 0:  # as O_j: the cells next to a return too
-                        k = 2 * self.measured_dilation + 1
-                        hits = torch.nn.functional.max_pool2d(hits, k, stride=1, padding=self.measured_dilation)
-                    recent = (state.evidence - 1.0 / self.evidence_frames).clamp(min=0.0)
-                    evidence = torch.maximum(self._max_mask(hits, valid, batch.record_len), recent)
+                    recent = evidence_map(state.evidence, self.evidence_frames, x.shape[-2:], self.bev_range,
+                                          self.evidence_dilation)
+                    now = evidence_points(self._max_mask(hits, valid, batch.record_len), self.bev_range)
+                    evidence = [torch.cat([old, new]) for old, new in zip(state.evidence, now)]
         ctx = None
         if getattr(self.fusion, "uses_context", False):
             ctx = FusionContext(batch.agent_rows("delay").to(x.device), batch.agent_rows("is_rsu").to(x.device),
@@ -374,7 +375,7 @@ class World4V2X(nn.Module):
             recon = x.new_zeros((b, d, h, w)) if self.tce is not None else None
             history = [x.new_zeros((b, d, h, w)) for _ in range(k)]
             hvalid = torch.zeros((b, k), dtype=torch.bool, device=x.device)
-            evidence = x.new_zeros((b, 1, h, w)) if self.evidence_frames else None
+            evidence = [x.new_zeros((0, 3)) for _ in range(b)] if self.evidence_frames else None
             return WorldState(hidden, recon, keys, history, hvalid, [{} for _ in range(b)], evidence)
         reset = batch.scenario_start.to(x.device).clone()
         for i, key in enumerate(keys):
@@ -401,8 +402,12 @@ class World4V2X(nn.Module):
                 moved = warp_bev(torch.stack([mem[a] for a in ids]), motion[i:i + 1].expand(len(ids), 4, 4), self.bev_range)
                 memory.append(dict(zip(ids, moved)))
         evidence = None
-        if self.evidence_frames:
-            evidence = move(state.evidence) if state.evidence is not None else x.new_zeros((b, 1, h, w))
+        if self.evidence_frames:  # the remembered returns: moved exactly, one frame older, forgotten at K
+            evidence = []
+            for i, pts in enumerate(state.evidence if state.evidence is not None else [x.new_zeros((0, 3))] * b):
+                m2 = motion[i].to(pts.dtype)
+                moved = torch.cat([pts[:, :2] @ m2[:2, :2].T + m2[:2, 3], pts[:, 2:] + 1.0], 1)
+                evidence.append(moved[moved[:, 2] < self.evidence_frames] if not bool(reset[i]) else pts[:0])
         return WorldState(hidden, recon, keys, history, hvalid, memory, evidence)
 
     def refine(self, x_hat, cond, m_hat, u_hat, seeds, fp32=None):
