@@ -259,7 +259,8 @@ class World4V2X(nn.Module):
         all rows are one sample's agents (the exported ego graph). ``observed``: the agents'
         measured observability in the ego frame (rows, C, H, W), which ``model.tce.observed_gates``
         needs (C = 2 with ``model.tce.free_space``: O_j, Fr_j); ``recent``: (B, 1, H, W) E^ of the
-        earlier frames (``model.tce.evidence_frames``), entering the gates as R^ = recent (1 - O^). Returns (x_hat, m_hat, belief, new hidden, F(t), head maps, denoising loss or None)."""
+        earlier frames (``model.tce.evidence_frames``), entering the gates as R^ = recent (1 - O^).
+        Returns (x_hat, m_hat, belief, new hidden, F(t), head maps, denoising loss or None)."""
         # 4. aggregation: X^ = max_j warp(X_j), M^ = max_j warp(M_j), U^ = 1 - M^
         with self.timer("fusion"):
             if ctx is not None:
