@@ -549,7 +549,7 @@ def test_observed_prior_opens_the_memory_only_where_no_agent_sees():
 
     with pytest.raises(ConfigError, match="model.tce.observed_prior needs model.tce.observed_gates"):
         load_config("tiny", ["model.tce.observed_prior=2"])
-    with pytest.raises(ConfigError, match="model.tce.observed_prior: expected a finite number >= 0"):
+    with pytest.raises(ConfigError, match=r"key 'model.tce.observed_prior' = -1.0 is outside its range \[0.0, inf\)"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=-1"])
     assert load_config("tiny", ["model.tce.observed_gates=true", "model.tce.observed_prior=2"]).model.tce.observed_prior == 2.0
 
@@ -691,7 +691,9 @@ def test_evidence_gates_hold_where_a_car_high_return_lay_lately_and_nobody_sees_
     assert float(seen[-1][:, 1].abs().max()) == 0.0
     with pytest.raises(ConfigError, match="model.tce.evidence_frames needs model.tce.observed_gates"):
         load_config("tiny", ["model.tce.evidence_frames=20"])
-    with pytest.raises(ConfigError, match="model.tce.evidence_frames: expected a whole number"):
+    with pytest.raises(ConfigError, match=r"key 'model.tce.evidence_frames' = -1 is outside its range \[0, inf\)"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=-1"])
-    with pytest.raises(ConfigError, match="model.tce.evidence_reach: expected a finite distance"):
+    with pytest.raises(ConfigError, match=r"key 'model.tce.evidence_frames' must be an integer, got 1.5"):
+        load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=1.5"])
+    with pytest.raises(ConfigError, match=r"key 'model.tce.evidence_reach' = -1.0 is outside its range \[0.0, inf\)"):
         load_config("tiny", ["model.tce.observed_gates=true", "model.tce.evidence_frames=4", "model.tce.evidence_reach=-1"])

@@ -310,10 +310,6 @@ class PostConfig:
     # LiDAR return at car height (ego-frame z within evidence_z) within evidence_dilation metres
     # of its footprint during the last evidence_frames frames; 0 frames: off
     evidence_frames: int = 0
-    # how far around a remembered return R^ reaches (metres, dilation by whole BEV cells): a car's
-    # returns lie on the sides its agents saw, its centre (where the head's peak is) up to half a
-    # car's length away
-    evidence_reach: float = 1.6
     evidence_dilation: float = 0.8
     evidence_z: list[float] = field(default_factory=lambda: [-1.6, -0.5])
     # and the memory (TCE's hidden state and fed-back map) cleared where the gate finds no
@@ -425,28 +421,13 @@ class Config:
         if self.model.tce.observed_gates and not self.model.tce.enabled:
             raise ConfigError(f"{where}: model.tce.observed_gates needs model.tce.enabled: true (without TCE there "
                               "are no memory gates to read the observability)")
-        if self.model.tce.observed_prior and not self.model.tce.observed_gates:
-            raise ConfigError(f"{where}: model.tce.observed_prior needs model.tce.observed_gates: true (it sets where "
-                              "the gates' observability convolutions start)")
-        if self.model.tce.free_space and not self.model.tce.observed_gates:
-            raise ConfigError(f"{where}: model.tce.free_space needs model.tce.observed_gates: true (the free space "
-                              "enters the gates through their observability convolutions)")
-        if self.model.tce.evidence_frames and not self.model.tce.observed_gates:
-            raise ConfigError(f"{where}: model.tce.evidence_frames needs model.tce.observed_gates: true (where a car "
-                              "was enters the gates through their observability convolutions)")
-        if not isinstance(self.model.tce.evidence_frames, int) or self.model.tce.evidence_frames < 0:
-            raise ConfigError(f"{where}: model.tce.evidence_frames: expected a whole number of frames >= 0, "
-                              f"got {self.model.tce.evidence_frames!r}")
-        if not math.isfinite(self.model.tce.evidence_reach) or self.model.tce.evidence_reach < 0:
-            raise ConfigError(f"{where}: model.tce.evidence_reach: expected a finite distance >= 0 (metres), "
-                              f"got {self.model.tce.evidence_reach}")
-        fz = self.model.tce.car_z
-        if len(fz) != 2 or not all(math.isfinite(float(v)) for v in fz) or not float(fz[0]) < float(fz[1]):
-            raise ConfigError(f"{where}: model.tce.car_z must be [low, high] with low < high (ego-frame metres, "
-                              f"the car-height band), got {fz}")
-        if not math.isfinite(self.model.tce.observed_prior) or self.model.tce.observed_prior < 0:
-            raise ConfigError(f"{where}: model.tce.observed_prior: expected a finite number >= 0 (a logit offset), "
-                              f"got {self.model.tce.observed_prior}")
+        tce = self.model.tce
+        for key, why in (("observed_prior", "it sets where the gates' observability convolutions start"),
+                         ("free_space", "the free space enters the gates through their observability convolutions"),
+                         ("evidence_frames", "where a car was enters the gates through their observability convolutions")):
+            if getattr(tce, key) and not tce.observed_gates:
+                raise ConfigError(f"{where}: model.tce.{key} needs model.tce.observed_gates: true ({why})")
+        self._check_band("model.tce.car_z", tce.car_z, where)
         for i in range(3):
             if d.lidar_range[i + 3] <= d.lidar_range[i]:
                 raise ConfigError(f"{where}: data.lidar_range: max must exceed min on axis {i}")
@@ -494,9 +475,7 @@ class Config:
             raise ConfigError(f"{where}: data.max_agents must be >= 1")
         if d.clip_length < 1:
             raise ConfigError(f"{where}: data.clip_length must be >= 1")
-        z = self.post.evidence_z
-        if len(z) != 2 or not z[0] < z[1]:
-            raise ConfigError(f"{where}: post.evidence_z must be [low, high] with low < high (ego-frame metres), got {z}")
+        self._check_band("post.evidence_z", self.post.evidence_z, where)
         if self.train.carry_memory and self.train.burn_in_frames > 0:
             raise ConfigError(f"{where}: train.carry_memory carries the memory from clip to clip, which replaces the "
                               f"burn-in; set train.burn_in_frames=0 (got {self.train.burn_in_frames})")
@@ -511,6 +490,12 @@ class Config:
                               f"evidence gate's last frame) by the current-frame heatmap; it needs post.evidence_frames > 0 "
                               f"(got {self.post.evidence_frames}) and model.head.current: true (got {self.model.head.current})")
 
+    @staticmethod
+    def _check_band(key: str, z: list, where: str) -> None:
+        """A car-height band: [low, high] ego-frame metres with low < high (finite: _check_numbers)."""
+        if len(z) != 2 or not float(z[0]) < float(z[1]):
+            raise ConfigError(f"{where}: {key} must be [low, high] with low < high (ego-frame metres, "
+                              f"the car-height band), got {z}")
 
     # (key, lowest, highest, lowest included): every numeric value is also checked to be finite
     _RANGES = (
@@ -528,6 +513,8 @@ class Config:
         ("model.som.kernel_size", 1, None, True), ("model.som.measured_dilation", 0, None, True),
         ("model.tce.hidden_channels", 1, None, True),
         ("model.tce.phi_layers", 1, None, True), ("model.tce.gru_layers", 1, None, True),
+        ("model.tce.observed_prior", 0.0, None, True), ("model.tce.evidence_frames", 0, None, True),
+        ("model.tce.evidence_reach", 0.0, None, True),
         ("model.cdr.hidden_channels", 1, None, True), ("model.cdr.body_layers", 1, None, True),
         ("model.cdr.unet_levels", 1, 5, True), ("model.cdr.time_embed_dim", 2, None, True),
         ("model.cdr.denoise_loss_weight", 0.0, None, True), ("model.head.channels", 1, None, True),
