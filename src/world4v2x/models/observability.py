@@ -73,6 +73,16 @@ class SpatialObservabilityMask(nn.Module):
 FREE_STOP = 0.6
 
 
+def _cells(x: torch.Tensor, y: torch.Tensor, size: tuple[int, int], bev_range) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ego-frame metres -> (flat cell index iy * W + ix, inside the map) on a (H, W) map over
+    ``bev_range`` (x0, y0, x1, y1): the one binning of points onto the BEV grid here."""
+    h, w = (int(v) for v in size)
+    x0, y0, x1, y1 = (float(v) for v in bev_range)
+    ix = torch.floor((x - x0) / ((x1 - x0) / w)).long()
+    iy = torch.floor((y - y0) / ((y1 - y0) / h)).long()
+    return iy * w + ix, (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+
+
 def free_space(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor, transforms: torch.Tensor, rows: int,
                size: tuple[int, int], bev_range, z_band) -> torch.Tensor:
     """Fr_j: 1 where a ray of agent j's LiDAR crossed the cell at car height on its way to a return,
@@ -115,10 +125,9 @@ def free_space(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.Tensor
         return out.view(rows, 1, h, w)
     steps = torch.arange(k, device=p.device, dtype=torch.float32)[None]
     s = s0[:, None] + (steps + 0.5) / n.clamp(min=1)[:, None] * (s1 - s0)[:, None]
-    ix = torch.floor((origin[:, 0:1] + s * d[:, 0:1] - x0) / cw).long()
-    iy = torch.floor((origin[:, 1:2] + s * d[:, 1:2] - y0) / ch).long()
-    ok = (steps < n[:, None]) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    out[(row[:, None] * (h * w) + iy * w + ix)[ok]] = 1.0
+    cell, inside = _cells(origin[:, 0:1] + s * d[:, 0:1], origin[:, 1:2] + s * d[:, 1:2], size, bev_range)
+    ok = (steps < n[:, None]) & inside
+    out[(row[:, None] * (h * w) + cell)[ok]] = 1.0
     return out.view(rows, 1, h, w)
 
 
@@ -135,11 +144,9 @@ def car_height_hits(pillars: torch.Tensor, counts: torch.Tensor, coords: torch.T
     row = coords[:, 0].long()[:, None].expand(-1, pillars.shape[1])[valid]
     t = transforms.float()[row]
     p = torch.einsum("pij,pj->pi", t[:, :3, :3], pillars[..., :3].float()[valid]) + t[:, :3, 3]
-    x0, y0, x1, y1 = (float(v) for v in bev_range)
-    ix = torch.floor((p[:, 0] - x0) / ((x1 - x0) / w)).long()
-    iy = torch.floor((p[:, 1] - y0) / ((y1 - y0) / h)).long()
-    ok = (p[:, 2] >= float(z_band[0])) & (p[:, 2] <= float(z_band[1])) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    out[(row * (h * w) + iy * w + ix)[ok]] = 1.0
+    cell, inside = _cells(p[:, 0], p[:, 1], size, bev_range)
+    ok = (p[:, 2] >= float(z_band[0])) & (p[:, 2] <= float(z_band[1])) & inside
+    out[(row * (h * w) + cell)[ok]] = 1.0
     return out.view(rows, 1, h, w)
 
 
@@ -161,17 +168,14 @@ def evidence_map(points: list[torch.Tensor], frames: int, size: tuple[int, int],
     """Per sample (N, 3) [x, y, age] ego-frame points -> (B, 1, H, W): in each cell the newest
     point's 1 - age / ``frames`` (0 where none), dilated by ``dilation`` cells (max)."""
     h, w = (int(v) for v in size)
-    x0, y0, x1, y1 = (float(v) for v in bev_range)
     device = points[0].device if points else torch.device("cpu")
     out = torch.zeros(len(points), h * w, device=device)
     for i, p in enumerate(points):
         if not len(p):
             continue
-        ix = torch.floor((p[:, 0] - x0) / ((x1 - x0) / w)).long()
-        iy = torch.floor((p[:, 1] - y0) / ((y1 - y0) / h)).long()
-        ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        cell, ok = _cells(p[:, 0], p[:, 1], size, bev_range)
         value = (1.0 - p[:, 2] / frames).clamp(min=0.0)
-        out[i].scatter_reduce_(0, (iy * w + ix)[ok], value[ok], reduce="amax")
+        out[i].scatter_reduce_(0, cell[ok], value[ok], reduce="amax")
     out = out.view(len(points), 1, h, w)
     if dilation > 0:
         out = F.max_pool2d(out, 2 * dilation + 1, stride=1, padding=dilation)
