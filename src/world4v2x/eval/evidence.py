@@ -162,8 +162,8 @@ def peak_within(prob: np.ndarray, grid, xy: np.ndarray, radius: float) -> np.nda
     rx, ry = int(np.ceil(radius / grid.cell_x)), int(np.ceil(radius / grid.cell_y))
     dx, dy = np.meshgrid(np.arange(-rx, rx + 1), np.arange(-ry, ry + 1))
     dx, dy = dx.ravel(), dy.ravel()
-    ix = np.floor((xy[:, 0] - grid.xmin) / grid.cell_x).astype(np.int64)
-    iy = np.floor((xy[:, 1] - grid.ymin) / grid.cell_y).astype(np.int64)
+    ix, iy, _ = grid_index(xy[:, 0], xy[:, 1], (grid.xmin, grid.ymin), (grid.cell_x, grid.cell_y),
+                           (grid.height, grid.width))
     cx, cy = ix[:, None] + dx[None], iy[:, None] + dy[None]  # (N, cells)
     d2 = ((grid.xmin + (cx + 0.5) * grid.cell_x - xy[:, :1]) ** 2 + (grid.ymin + (cy + 0.5) * grid.cell_y - xy[:, 1:]) ** 2)
     ok = (cx >= 0) & (cx < grid.width) & (cy >= 0) & (cy < grid.height)
