@@ -354,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="write a simulated dataset in the OPV2V/V2XSet on-disk format",
                        description="CARLA-free traffic + LiDAR simulator. Writes DIR/{train,validate,test}/<scenario>/"
                                    "<agent>/<stem>.pcd|yaml exactly as OPV2V/V2XSet do. Presets: tiny (tests, seconds), "
-                                   "demo (the main job), opv2v-like (64-ch LiDAR, 2-5 CAVs), v2xset-like (32-ch, RSUs).")
+                                   "demo (the main job), urban (built for occlusion), opv2v-like (64-ch LiDAR, 2-5 CAVs), v2xset-like (32-ch, RSUs).")
     s.add_argument("--out", required=True, help="dataset root to write")
     s.add_argument("--preset", default="demo", help="tiny | demo | urban (built for occlusion) | opv2v-like | v2xset-like")
     s.add_argument("--scenarios", type=COUNT, default=None, help="train scenarios (validate/test get a quarter, at least 1)")
