@@ -5,7 +5,8 @@
 
 Prints one table and writes JSON:
 1. ``model_speed`` on the full OPV2V grid (704 x 200, 5 agents x 16k pillars) for World4V2X,
-   Model 3, single and (without ``--quick``) every comparison method of Table 1, fp32 and bf16:
+   Model 3, single and every comparison method of Table 1 (``--quick``: World4V2X and single on
+   the demo preset), fp32 and bf16:
    frames/s, whole-scene and ego-side ms, peak GPU memory, bytes sent;
 2. ``train_speed`` of the demo recipe (World4V2X, Model 3) on freshly simulated demo training
    data, fp32 and bf16: steps/s;
@@ -67,8 +68,8 @@ def main() -> int:
         return 2
     preset = "demo" if a.quick else "opv2v"
     r, sec = run([py, str(HERE / "model_speed.py"), "--preset", preset, "--device", a.device, "--reps", "1" if a.quick else "10",
-                  "--variants", "world4v2x,framewise,single" + ("" if a.quick else
-                                                                 ",maxfuse,late,early,attfuse,v2xvit,where2comm,"
+                  "--variants", "world4v2x,single" + ("" if a.quick else
+                                                                 ",framewise,maxfuse,late,early,attfuse,v2xvit,where2comm,"
                                                                  "select2col,ermvp,cost,confidence_v2x"),
                   "--precisions", "fp32,bf16", "--json",
                   str(Path(tempfile.gettempdir()) / "w4v_gpu_model.json")])

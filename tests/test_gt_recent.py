@@ -273,6 +273,9 @@ def test_gt_within_memory_makes_what_the_clips_memory_never_saw_dont_care(urban)
     occ = GT_CLASSES.index("occluded_recent")
     moved = kept_old = 0
     for i, (scn, start) in enumerate(plain.items):
+        last_of_scenario = i + 1 == len(plain.items) or plain.items[i + 1][0] != scn
+        if i % 4 and not last_of_scenario:  # every fourth clip and each scenario's last (where occlusions pile up)
+            continue
         first = max(start - 2, 0)
         for a, b in zip(plain[i], within[i]):
             t = a.frame

@@ -428,3 +428,79 @@ def test_coasting_holds_a_confirmed_track_at_its_predicted_place_in_the_world_fr
     assert len(short[7]["pred_boxes"]) == 1
     with pytest.raises(ValueError, match="no ego_pose"):
         co.coast_frames([{**frames[0], "ego_pose": None}])
+
+
+def test_memory_ceiling_holds_or_moves_the_last_seen_box_of_each_hidden_car(urban, tmp_path):
+    """scripts/memory_ceiling.py: every occluded_recent vehicle-frame of the split (the count of
+    ``stats``) gets the box where it was last seen, held or moved on at constant velocity; a
+    parked car is found by both; when every vehicle of the world state moves 1 m per frame along
+    x, constant velocity finds all of them and holding none that is 3 or more frames out of sight."""
+    import importlib.util
+    import json
+    import shutil
+    from pathlib import Path
+
+    from world4v2x.config import load_config
+    from world4v2x.data.stats import dataset_stats
+
+    spec = importlib.util.spec_from_file_location("memory_ceiling", Path(__file__).parents[1] / "scripts" / "memory_ceiling.py")
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    res = mc.ceiling(urban)
+    want = dataset_stats(load_config("urban", [f"data.root={urban}"]), ["test"])["test"]["occluded_recent"]
+    assert res["objects"] == want > 0
+    g = res["groups"]
+    for group in mc.GROUPS:
+        assert g[group]["all ages"]["n"] == sum(r["n"] for lab, r in g[group].items() if lab != "all ages")
+    assert g["parked"]["all ages"]["n"] + g["moving"]["all ages"]["n"] == res["objects"]
+    if g["parked"]["all ages"]["n"]:
+        assert g["parked"]["all ages"]["hold recall@0.5"] == 1.0
+    # every vehicle moving at 1 m per frame (36 km/h) along world x; who hit whom is unchanged
+    moved = tmp_path / "moved"
+    shutil.copytree(urban, moved)
+    for path in (moved / "test").glob("*/world_state.json"):
+        doc = json.loads(path.read_text())
+        for k, stem in enumerate(sorted(doc["frames"])):
+            for e in doc["frames"][stem].values():
+                e["location"][0] += 1.0 * k
+                e["speed"] = 36.0
+        path.write_text(json.dumps(doc))
+    res = mc.ceiling(moved)
+    g = res["groups"]
+    assert res["objects"] > 0 and g["moving"]["all ages"]["n"] == res["objects"]
+    assert g["all"]["all ages"]["constant velocity recall@0.7"] == 1.0
+    old = [row for lab, row in g["all"].items() if lab in ("3-5", "6-10", "11+") and row["n"]]
+    assert old and all(row["hold recall@0.5"] == 0.0 for row in old)  # 3 m or more off a 4-6 m car
+    assert "| moving | all ages |" in mc.table(res)
+
+
+def test_memory_ceiling_asks_what_the_runs_own_detections_could_keep(monkeypatch):
+    """memory_ceiling.own_memory on saved predictions: a parked car seen in frames 0-3 (found in
+    1-2, missed in 3, the frame of its last hit), hidden in 4-6 and found again only in 4; the ego
+    drives 1 m per frame, so the run's box of frame 2 held in the world frame still matches it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("memory_ceiling", Path(__file__).parents[1] / "scripts" / "memory_ceiling.py")
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    vis, occ = 0, 1
+    frames = []
+    for t in range(7):
+        pose = np.eye(4)
+        pose[0, 3] = 1.0 * t
+        car = np.array([[10.0 - t, 3.0, 0.0, 4.5, 1.9, 1.5, 0.0]])
+        found = t in (1, 2, 4)
+        frames.append({"scenario": "s", "frame": t, "ego_pose": pose, "gt_boxes": car, "gt_ids": np.array([7]),
+                       "gt_class": np.array([vis if t < 4 else occ]), "gt_age": np.array([0 if t < 4 else t - 3]),
+                       "pred_boxes": car + [[0.2, 0, 0, 0, 0, 0, 0]] if found else np.zeros((0, 7)),
+                       "pred_scores": np.array([0.9]) if found else np.zeros(0)})
+    monkeypatch.setattr(mc, "load_predictions", lambda p: {"frames": frames})
+    res = mc.own_memory("run")
+    short, mid = res["rows"]["1-2"], res["rows"]["3-5"]
+    assert res["objects"] == 3 and short["n"] == 2 and mid["n"] == 1
+    assert short["found then"] == 0.0 and short["found before"] == 1.0 and short["found now"] == 0.5
+    assert short["found now if found before"] == 0.5 and short["own box held recall@0.5"] == 1.0
+    assert mid["found now"] == 0.0 and mid["own box held recall@0.5"] == 1.0
+    assert mc.own_memory("run", window=0)["rows"]["all ages"]["found before"] == 0.0  # frame 3 alone: missed
+    assert "| 1-2 | 2 | 0.0 % | 100.0 % | 50.0 % | 50.0 % | 100.0 % |" in mc.own_table(res)

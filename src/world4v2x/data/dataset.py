@@ -702,12 +702,12 @@ class CoopDataset:
 
     def visibility(self, scn: Scenario, t: int, ego: int, wild: WildConfig | None = None):
         """The vehicles of ``data.gt: all`` at frame ``t`` (in range, ego frame) as ((M,) ids,
-        (M,) class indices into ``GT_CLASSES``), without reading a cloud."""
+        (M,) class indices into ``GT_CLASSES``, (M,) ``gt_age``), without reading a cloud."""
         wild = wild or self.wild
         metas_t = {a: self._meta(scn, a, t) for a in scn.agents}
         ego_pose = np.asarray(metas_t[ego]["lidar_pose"], dtype=np.float64)
-        _, ids, cls, _ = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
-        return ids, cls
+        _, ids, cls, age = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
+        return ids, cls, age
 
     def world_vehicles(self, scn: Scenario, t: int, ego: int):
         """Every vehicle of the world state at frame ``t`` (the ego and CAVs included, no range

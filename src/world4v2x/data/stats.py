@@ -82,7 +82,7 @@ def longest_disappearance(cfg: Config, split: str = "test") -> dict | None:
         runs: dict = {}  # vehicle -> (first hidden frame, frames hidden so far) of its open run
         last: dict = {}  # vehicle -> its class in the previous frame
         for t in range(len(scn) + 1):
-            ids, cls = ds.visibility(scn, t, ego, sync) if t < len(scn) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            ids, cls, _ = ds.visibility(scn, t, ego, sync) if t < len(scn) else (np.zeros(0, np.int64),) * 3
             now = dict(zip(ids.tolist(), cls.tolist()))
             for v in list(runs):  # runs that end here: the vehicle is seen again, or leaves range / the scenario
                 if now.get(v) not in hidden:
