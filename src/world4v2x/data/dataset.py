@@ -28,6 +28,7 @@ import yaml
 from ..config import DataConfig, WildConfig
 from ..geometry import boxes_to_corners, corners_in_range, pose_to_matrix, relative_transform, vehicles_to_boxes
 from ..io import PCDError, read_pcd
+from ..io.world_state import WORLD_STATE_FILE, WORLD_STATE_FORMAT
 
 log = logging.getLogger(__name__)
 
@@ -399,7 +400,6 @@ class Sample:
 
 
 GT_CLASSES = ("visible", "occluded_recent", "unseen", "cav")
-WORLD_STATE_FILE = "world_state.json"
 # how long an occluded_recent vehicle has been out of every member agent's sight: bins of its
 # ``gt_age`` (frames since the last hit, 10 Hz); the last bin is open
 AGE_BINS = ((1, 2), (3, 5), (6, 10), (11, None))
@@ -429,8 +429,8 @@ def load_world_state(scn: "Scenario") -> dict | None:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{path}: unreadable world-state file ({exc})") from exc
-    if not isinstance(doc, dict) or doc.get("format") != "world4v2x-world-state-1" or not isinstance(doc.get("frames"), dict):
-        raise DatasetError(f"{path}: not a world4v2x world-state file (key 'format' must be 'world4v2x-world-state-1')")
+    if not isinstance(doc, dict) or doc.get("format") != WORLD_STATE_FORMAT or not isinstance(doc.get("frames"), dict):
+        raise DatasetError(f"{path}: not a world4v2x world-state file (key 'format' must be '{WORLD_STATE_FORMAT}')")
     missing = [s for s in scn.stems if s not in doc["frames"]]
     if missing:
         raise DatasetError(f"{path}: no entry for frame(s) {', '.join(missing[:3])} of the scenario")

@@ -1,4 +1,4 @@
-"""File formats: PCD point clouds and the frame yaml."""
+"""File formats: PCD point clouds, the frame yaml and the simulator's world state (``world_state``)."""
 
 from .pcd import PCDError, read_pcd, write_pcd
 

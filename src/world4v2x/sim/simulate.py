@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 
 from ..io import write_pcd
+from ..io.world_state import write_world_state
 from .lidar import LidarSpec, cast
 from .town import DT, URBAN_VEHICLE_TYPES, VEHICLE_TYPES, Layout, Town, Traffic, make_patches, make_town, spawn_traffic, step_traffic
 
@@ -313,23 +314,6 @@ def simulate_scenario(preset: SimPreset, out_dir: Path, split: str, k: int, seed
         t_sim += DT
     write_world_state(scn_dir, agent_ids, world_frames)
     return {"scenario": f"{split}/{name}", "agents": len(agent_ids), "frames": frames, "points": n_points}
-
-
-WORLD_STATE_FILE = "world_state.json"
-
-
-def write_world_state(scn_dir: Path, agent_ids: list, frames: dict) -> Path:
-    """``<scenario>/world_state.json``: per frame stem every vehicle of the scene (its frame-yaml
-    entry, ``cav``, and ``hits``: LiDAR returns per agent id). A file, not a folder, so the OPV2V
-    layout stays exactly what other loaders read (they take every folder for an agent)."""
-    import json
-
-    doc = {"format": "world4v2x-world-state-1", "agents": [int(a) for a in agent_ids],
-           "frames": {stem: {str(v): e for v, e in veh.items()} for stem, veh in frames.items()}}
-    tmp = scn_dir / (WORLD_STATE_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, separators=(",", ":")))
-    os.replace(tmp, scn_dir / WORLD_STATE_FILE)
-    return scn_dir / WORLD_STATE_FILE
 
 
 def _job(args):
