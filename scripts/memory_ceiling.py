@@ -37,7 +37,7 @@ import numpy as np
 
 from world4v2x.config import load_config
 from world4v2x.data import CoopDataset
-from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, DatasetError, age_bin_index, age_bin_label, load_world_state
+from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, age_bin_index, age_bin_label
 from world4v2x.eval.ap import match_frame
 from world4v2x.eval.predictions import PredictionsError, load_predictions
 from world4v2x.geometry.boxes import transform_boxes, vehicles_to_boxes
@@ -48,6 +48,7 @@ WORLD = np.zeros(6)  # the identity pose: boxes in the world frame
 PARKED_KMH = 1.0
 KINDS = ("hold", "constant velocity")
 GROUPS = ("all", "parked", "moving")
+LABELS = [age_bin_label(a, b) for a, b in AGE_BINS] + ["all ages"]  # the age bins, then every age
 
 
 def _box(vehicle: str, entry: dict) -> np.ndarray:
@@ -61,18 +62,11 @@ def ceiling(data, config: str = "urban", split: str = "test", overrides=()) -> d
     sync = dataclasses.replace(cfg.wild, setting="sync")
     ds = CoopDataset(cfg.data, sync, split)
     occ = GT_CLASSES.index("occluded_recent")
-    labels = [age_bin_label(a, b) for a, b in AGE_BINS] + ["all ages"]
-    counts = {g: {lab: np.zeros(5, np.int64) for lab in labels} for g in GROUPS}  # n, hold .5/.7, cv .5/.7
-    world, name = None, None
-    for scn, t, ego in ds.stream():
-        if scn.name != name:
-            name, world = scn.name, load_world_state(scn)
-            if world is None:
-                raise DatasetError(f"{scn.path}: no world_state.json (real OPV2V / V2XSet data): the ceiling needs "
-                                   "the simulator's world state")
+    counts = {g: {lab: np.zeros(5, np.int64) for lab in LABELS} for g in GROUPS}  # n, hold .5/.7, cv .5/.7
+    for scn, t, ego in ds.stream():  # data.gt=all: the dataset refused a scenario without a world state
+        frames = ds.world_state(scn)["frames"]
         ids, cls, age = ds.visibility(scn, t, ego, sync)
         for v, a, b in zip(ids[cls == occ].tolist(), age[cls == occ].tolist(), age_bin_index(age[cls == occ]).tolist()):
-            frames = world["frames"]
             key = str(v)
             now_e, last_e = frames[scn.stems[t]][key], frames[scn.stems[t - a]][key]
             now, hold = _box(key, now_e), _box(key, last_e)
@@ -86,12 +80,12 @@ def ceiling(data, config: str = "urban", split: str = "test", overrides=()) -> d
             for g in ("all", motion):
                 counts[g]["all ages"] += hit
                 if b >= 0:
-                    counts[g][labels[b]] += hit
+                    counts[g][LABELS[b]] += hit
     out = {"objects": int(counts["all"]["all ages"][0]), "split": split, "data": str(data),
            "recent_frames": cfg.data.recent_frames, "groups": {}}
     for g in GROUPS:
         out["groups"][g] = {}
-        for lab in labels:
+        for lab in LABELS:
             c = counts[g][lab]
             row = {"n": int(c[0])}
             for j, kind in enumerate(KINDS):
@@ -123,8 +117,7 @@ def own_memory(predictions, window: int = 20) -> dict:
         ids = f["gt_ids"].tolist()
         match[key] = {ids[j]: int(order[d]) for d, j in enumerate(gt_of[0].tolist()) if j >= 0}
     occ = GT_CLASSES.index("occluded_recent")
-    labels = [age_bin_label(a, b) for a, b in AGE_BINS] + ["all ages"]
-    counts = {lab: np.zeros(6, np.int64) for lab in labels}  # n, then, before, now, now and before, held
+    counts = {lab: np.zeros(6, np.int64) for lab in LABELS}  # n, then, before, now, now and before, held
     for key, f in at.items():
         hidden = np.nonzero(f["gt_class"] == occ)[0]
         for j, b in zip(hidden.tolist(), age_bin_index(f["gt_age"][hidden]).tolist()):
@@ -143,7 +136,7 @@ def own_memory(predictions, window: int = 20) -> dict:
                             held], np.int64)
             counts["all ages"] += hit
             if b >= 0:
-                counts[labels[b]] += hit
+                counts[LABELS[b]] += hit
     rows = {}
     for lab, c in counts.items():
         n, before = int(c[0]), int(c[2])

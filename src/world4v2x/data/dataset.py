@@ -668,9 +668,7 @@ class CoopDataset:
         """``data.gt: all``: every vehicle of the world state within the evaluation range (ego
         frame at t), CAVs included, the ego itself excluded; with its visibility class and the
         frames since a member agent last hit it (0 visible now or a CAV, -1 unseen)."""
-        if scn.name not in self._world:
-            self._world[scn.name] = load_world_state(scn)
-        world = self._world[scn.name]
+        world = self.world_state(scn)
         if world is None:
             raise DatasetError(f"{scn.path}: no {WORLD_STATE_FILE} (real OPV2V / V2XSet data): only data.gt=visible "
                                "can be evaluated here")
@@ -709,13 +707,18 @@ class CoopDataset:
         _, ids, cls, age = self._all_gt(scn, t, ego, ego_pose, self._members(scn, t, ego, metas_t, wild))
         return ids, cls, age
 
+    def world_state(self, scn: Scenario) -> dict | None:
+        """The scenario's world state (``load_world_state``), read once per dataset; None where
+        it has none (real OPV2V / V2XSet)."""
+        if scn.name not in self._world:
+            self._world[scn.name] = load_world_state(scn)
+        return self._world[scn.name]
+
     def world_vehicles(self, scn: Scenario, t: int, ego: int):
         """Every vehicle of the world state at frame ``t`` (the ego and CAVs included, no range
         cut) as ((M, 7) boxes in the ego LiDAR frame, (4, 4) ego LiDAR to world), or None where the
         scenario has no world state (real OPV2V / V2XSet)."""
-        if scn.name not in self._world:
-            self._world[scn.name] = load_world_state(scn)
-        world = self._world[scn.name]
+        world = self.world_state(scn)
         if world is None:
             return None
         ego_pose = np.asarray(self._meta(scn, ego, t)["lidar_pose"], dtype=np.float64)
