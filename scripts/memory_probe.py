@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from world4v2x.data import CoopDataset
-from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, DatasetError, age_bin_index, age_bin_label, load_world_state
+from world4v2x.data.dataset import AGE_BINS, GT_CLASSES, age_bin_index, age_bin_label
 from world4v2x.engine.evaluate import run_stream, wild_for
 from world4v2x.engine.inference import load_trained
 from world4v2x.eval.ap import match_frame
@@ -70,9 +70,7 @@ def probe(checkpoint, data, split: str = "test", scenarios=None, setting: str = 
     seen = {}  # Phi's gate of the frame, caught where the model computes it
     worlds = {}
     for scn in [base.find_scenario(s) for s in scenarios] if scenarios else base.scenarios:
-        worlds[scn.name] = (scn, load_world_state(scn))
-        if worlds[scn.name][1] is None:
-            raise DatasetError(f"{scn.path}: no world_state.json (real OPV2V / V2XSet data): nothing to probe")
+        worlds[scn.name] = (scn, base.world_state(scn))  # data.gt=all: the dataset refuses a split without one
 
     def read(fin, out, boxes, scores):  # run_stream's per-frame hook: the maps at every vehicle's cell
         scn, world = worlds[fin.scenario]

@@ -177,6 +177,54 @@ def test_a_training_batch_carries_the_dont_care_boxes_into_the_loss(urban):
     loss["total"].backward()
 
 
+def test_hidden_weight_weighs_the_occluded_recent_targets_and_nothing_else():
+    """``loss.hidden_weight`` w: a target out of sight now (``gt_age`` > 0) counts w times in the
+    heatmap's positive term and in the regressions; a visible one and the negatives as before."""
+    grid = BEVGrid(-25.6, -12.8, 0.8, 0.8, 32, 64)
+    heads = {w: CenterPointHead(in_channels=8, channels=8, loss_weights={
+        "heatmap_weight": 1.0, "offset_weight": 1.0, "z_weight": 1.0, "size_weight": 1.0, "rot_weight": 1.0,
+        "hidden_weight": w}) for w in (1.0, 4.0)}
+    maps = {k: torch.full((1, c, 32, 64), -1.0) for k, c in (("heatmap", 1), ("offset", 2), ("z", 1), ("size", 3), ("rot", 2))}
+    gt, gmask = torch.tensor([[_box(-10.0, 0.0), _box(10.0, 4.0)]]), torch.ones(1, 2, dtype=torch.bool)
+
+    def loss(w, age):
+        return heads[w].get_loss(maps, gt, gmask, grid, targets=heads[w].assign(gt, gmask, grid, gt_age=age))
+
+    visible, hidden = torch.tensor([[0, 0]]), torch.tensor([[0, 3]])
+    base = loss(1.0, hidden)
+    for k in ("heatmap", "offset", "size"):
+        assert torch.isclose(loss(4.0, visible)[k], base[k])  # nothing hidden: the plain loss
+    # the logits are the same at both peaks, so each positive adds the same focal term p0 (and the
+    # same regression error r0); with 2 positives the normaliser is 2 either way
+    p = torch.sigmoid(torch.tensor(-1.0))
+    p0 = -torch.log(p) * (1 - p) ** 2
+    assert torch.isclose(loss(4.0, hidden)["heatmap"] - base["heatmap"], 3 * p0 / 2, rtol=1e-4)
+    for k in ("offset", "z", "size", "rot"):  # the two boxes' errors e1 (visible) and e2 (hidden): (e1 + 4 e2) / 2
+        e = [heads[1.0].get_loss(maps, gt[:, i:i + 1], gmask[:, :1], grid)[k] for i in (0, 1)]
+        assert torch.isclose(loss(4.0, hidden)[k], (e[0] + 4 * e[1]) / 2, rtol=1e-4)
+    with pytest.raises(ValueError, match="occlusion ages"):
+        heads[4.0].assign(gt, gmask, grid)
+
+
+def test_a_training_batch_carries_the_occlusion_ages_to_the_hidden_weight(urban):
+    from world4v2x.config import ConfigError
+
+    cfg = load_config("tiny", [f"data.root={urban}", "data.gt=recent", "loss.hidden_weight=4"])
+    _, recent = _samples(urban, "recent")
+    frames = [prepare_frame(s, cfg) for s in recent if (s.gt_age > 0).any()][:2]
+    assert frames, "the fixture must have occluded_recent vehicles"
+    batch = collate(frames)
+    for i, f in enumerate(frames):
+        np.testing.assert_array_equal(batch.gt_age[i, :len(f.gt_age)].numpy(), f.gt_age)
+    model = build_model(cfg).train()
+    out = model(batch)
+    plain = build_model(load_config("tiny", [f"data.root={urban}", "data.gt=recent"])).train()
+    plain.load_state_dict(model.state_dict())
+    assert model.get_loss(out, batch)["heatmap"] > plain.get_loss(out, batch)["heatmap"]
+    with pytest.raises(ConfigError, match="hidden_weight"):
+        load_config("tiny", [f"data.root={urban}", "loss.hidden_weight=4"])
+
+
 def test_eval_gt_recent_states_it_and_saved_predictions_keep_the_dont_care(urban, tmp_path, capsys):
     cfg = load_config("tiny", [f"data.root={urban}"])
     ck = save_checkpoint(tmp_path / "m.pt", model=build_model(cfg), cfg=cfg)

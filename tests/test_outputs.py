@@ -396,6 +396,30 @@ def test_memory_probe_reads_the_maps_at_each_vehicle_by_class_age_and_motion(tin
         mp.probe(ck3, tiny_data, "test", scenarios=["0"])
 
 
+def test_warp_blur_measures_what_repeated_warps_keep_of_a_car(urban, capsys):
+    """scripts/warp_blur.py: an ego at rest (identity motions) or moving by whole cells keeps the
+    car exactly; half-cell steps blur it from the second warp on (the first is the exact one),
+    more with every warp; on data it prints the table."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("warp_blur", Path(__file__).parents[1] / "scripts" / "warp_blur.py")
+    wb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(wb)
+    rng, after = (-25.6, -12.8, 25.6, 12.8), (1, 2, 5)
+    still = wb.kept([np.eye(4)] * 5, rng, 0.8, after, places=((4.0, 2.0),), stride=1)
+    whole, half = np.eye(4), np.eye(4)
+    whole[0, 3], half[0, 3] = -1.6, -0.4  # the ego drives 2 cells, half a cell along x
+    steps = wb.kept([whole] * 5, rng, 0.8, after, places=((4.0, 2.0),), stride=1)
+    blurred = wb.kept([half] * 5, rng, 0.8, after, places=((4.0, 2.0),), stride=1)
+    for k in after:
+        assert np.allclose(still[k], 1.0) and np.allclose(steps[k], 1.0, atol=1e-5)
+    footprint = [np.mean([v[0] for v in blurred[k]]) for k in after]
+    assert footprint[0] == pytest.approx(1.0) and 1.0 > footprint[1] > footprint[2] > 0.5  # one warp is the exact one
+    assert wb.main(["--data", str(urban), "--scenarios", "1"]) == 0
+    assert "| 10 |" in capsys.readouterr().out
+
+
 def test_coasting_holds_a_confirmed_track_at_its_predicted_place_in_the_world_frame():
     """scripts/coast.py: a car detected in frames 0-3, missed in 4-6, found again in 7, the ego
     driving 1 m per frame and the car 1.5 m: the coasted box of each missed frame lies where the car

@@ -297,6 +297,9 @@ class LossConfig:
     rot_weight: float = 1.0
     focal_alpha: float = 2.0
     focal_beta: float = 4.0
+    # the weight of the occluded_recent targets (``data.gt: recent``: hit by a member agent within
+    # the window, not now) in the heatmap's positive term and the regressions; 1: as every target
+    hidden_weight: float = 1.0
 
 
 @dataclass
@@ -482,6 +485,9 @@ class Config:
         if self.train.gt_within_memory and d.gt != "recent":
             raise ConfigError(f"{where}: train.gt_within_memory turns the occluded_recent vehicles a clip's memory has not "
                               f"seen into don't-care; it needs data.gt=recent, got data.gt={d.gt}")
+        if self.loss.hidden_weight != 1.0 and d.gt != "recent":
+            raise ConfigError(f"{where}: loss.hidden_weight weighs the occluded_recent targets, which only data.gt=recent "
+                              f"trains on; got data.gt={d.gt} with loss.hidden_weight={self.loss.hidden_weight}")
         if self.post.evidence_memory and self.post.evidence_frames <= 0:
             raise ConfigError(f"{where}: post.evidence_memory clears the memory where the evidence gate finds nothing; "
                               f"it needs post.evidence_frames > 0, got {self.post.evidence_frames}")
@@ -502,7 +508,7 @@ class Config:
         ("data.voxel_size", 0.0, None, False), ("data.max_points_per_pillar", 1, None, True),
         ("data.max_pillars", 1, None, True), ("data.comm_range", 0.0, None, False), ("data.max_agents", 1, None, True),
         ("data.clip_length", 1, None, True), ("data.clip_stride", 1, None, True), ("data.recent_frames", 1, None, True),
-        ("train.burn_in_frames", 0, None, True),
+        ("train.burn_in_frames", 0, None, True), ("loss.hidden_weight", 0.0, None, True),
         ("wild.transmission_delay_ms", 0.0, None, True), ("wild.backbone_delay_ms", 0.0, None, True),
         ("wild.pose_noise_xy", 0.0, None, True), ("wild.pose_noise_yaw", 0.0, None, True),
         ("wild.message_loss", 0.0, 1.0, True),

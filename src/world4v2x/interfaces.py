@@ -25,7 +25,9 @@ class CoopBatch:
     (B, L); gt_boxes (B, G, 7) ego frame at t with gt_mask, gt_ids (B, G); scenario_start (B,)
     bool; seeds (B,) per (scenario, frame); agent_ids per sample (ego first); points_sent (B,)
     raw LiDAR points the non-ego agents transmitted (early fusion only, else 0); dc_boxes (B, K,
-    7) with dc_mask (B, K): the don't-care boxes of ``data.gt: recent`` (None otherwise).
+    7) with dc_mask (B, K): the don't-care boxes of ``data.gt: recent`` (None otherwise); gt_age
+    (B, G): frames since a member agent last hit each GT box (0: visible now; -1 padding; None
+    where the ground truth carries no ages).
     """
 
     pillars: torch.Tensor
@@ -50,6 +52,7 @@ class CoopBatch:
     points_sent: torch.Tensor | None = None
     dc_boxes: torch.Tensor | None = None
     dc_mask: torch.Tensor | None = None
+    gt_age: torch.Tensor | None = None
 
     def to(self, device) -> "CoopBatch":
         kw = {}

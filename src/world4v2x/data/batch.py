@@ -135,6 +135,8 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
     gt = np.zeros((b, gmax, 7), np.float32)
     gmask = np.zeros((b, gmax), bool)
     gids = np.full((b, gmax), -1, np.int64)
+    with_age = all(f.gt_age is not None for f in frames)
+    age = np.full((b, gmax), -1, np.int64)
     with_dc = any(f.dc_boxes is not None for f in frames)
     dmax = max([1] + [len(f.dc_boxes) for f in frames if f.dc_boxes is not None])
     dc = np.zeros((b, dmax, 7), np.float32)
@@ -149,6 +151,8 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
             speed[i, :n] = f.speed
         m = len(f.gt_boxes)
         gt[i, :m], gmask[i, :m], gids[i, :m] = f.gt_boxes, True, f.gt_ids
+        if with_age:
+            age[i, :m] = f.gt_age
         if f.dc_boxes is not None:
             dc[i, :len(f.dc_boxes)], dmask[i, :len(f.dc_boxes)] = f.dc_boxes, True
     t = torch.from_numpy
@@ -175,6 +179,7 @@ def collate(frames: list[FrameInput]) -> CoopBatch:
         points_sent=torch.tensor([f.points_sent for f in frames], dtype=torch.long),
         dc_boxes=t(dc) if with_dc else None,
         dc_mask=t(dmask) if with_dc else None,
+        gt_age=t(age) if with_age else None,
     )
 
 

@@ -134,7 +134,7 @@ class World4V2X(nn.Module):
         """One frame's training loss: the head's detection loss against the batch's GT, plus the
         weighted denoising term where CDR reports one and the current-frame heatmap's focal term
         (``model.head.current``, the same targets). A dict of terms with ``total``."""
-        tg = self.head.assign(batch.gt_boxes, batch.gt_mask, self.grid, batch.dc_boxes, batch.dc_mask)
+        tg = self.head.assign(batch.gt_boxes, batch.gt_mask, self.grid, batch.dc_boxes, batch.dc_mask, batch.gt_age)
         loss = self.head.get_loss(out.maps, batch.gt_boxes, batch.gt_mask, self.grid, targets=tg)
         if out.current is not None:
             loss["current"] = self.head.heatmap_loss(out.current, tg)

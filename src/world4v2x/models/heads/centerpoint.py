@@ -21,6 +21,8 @@ class CenterPointHead(nn.Module):
         self.min_overlap, self.min_radius, self.top_k = min_overlap, min_radius, top_k
         self.loss_weights = dict(loss_weights or {"heatmap_weight": 1.0, "offset_weight": 1.0, "z_weight": 1.0,
                                                   "size_weight": 1.0, "rot_weight": 1.0})
+        # ``loss.hidden_weight``: a weight of the targets, not of a term (``assign`` applies it)
+        self.hidden_weight = float(self.loss_weights.pop("hidden_weight", 1.0))
         self.shared = nn.Sequential(nn.Conv2d(in_channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels), nn.ReLU())
         self.heads = nn.ModuleDict()
         for name, out in HEAD_CHANNELS.items():
@@ -42,12 +44,19 @@ class CenterPointHead(nn.Module):
         return self.heads["heatmap"](self.shared(x))
 
     def assign(self, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid,
-               dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None) -> dict:
+               dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None,
+               gt_age: torch.Tensor | None = None) -> dict:
         """Targets of padded GT boxes (B, G, 7) with mask (B, G) on ``grid`` (CornerNet radius,
         ``min_overlap`` / ``min_radius``). Don't-care boxes (``dc_boxes`` (B, K, 7), ``dc_mask``)
-        take their heatmap footprint out of the negatives."""
+        take their heatmap footprint out of the negatives. With ``hidden_weight`` other than 1 the
+        boxes out of sight now (``gt_age`` (B, G) > 0) carry that weight in the loss."""
+        weights = None
+        if self.hidden_weight != 1.0:
+            if gt_age is None:
+                raise ValueError("loss.hidden_weight needs the ground truth's occlusion ages (data.gt=recent)")
+            weights = 1.0 + (self.hidden_weight - 1.0) * (gt_age > 0).float()
         return batch_targets(gt_boxes, gt_mask, grid, gt_boxes.shape[1] + 1, self.min_overlap, self.min_radius,
-                             dc_boxes, dc_mask)
+                             dc_boxes, dc_mask, weights)
 
     def get_loss(self, maps: dict, gt_boxes: torch.Tensor, gt_mask: torch.Tensor, grid: BEVGrid,
                  dc_boxes: torch.Tensor | None = None, dc_mask: torch.Tensor | None = None,

@@ -75,19 +75,29 @@ def dont_care_map(dc_boxes: np.ndarray, grid: BEVGrid, min_overlap: float = 0.1,
     return dc > 0
 
 
-def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2) -> dict:
+def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2,
+                  weights: np.ndarray | None = None) -> dict:
     """(M, 7) boxes in the ego frame -> targets on the BEV grid.
 
     heatmap (H, W) float32; ``index`` (K,) flat cell index; ``mask`` (K,) bool; ``offset`` (K, 2)
     sub-cell offset; ``z`` (K, 1); ``size`` (K, 3) log sizes; ``rot`` (K, 2) sin, cos.
-    Boxes whose centre lies off the grid are skipped.
+    Boxes whose centre lies off the grid are skipped. With ``weights`` (M,) also ``weight`` (K,)
+    (each target's weight in the regressions) and ``pos_weight`` (H, W) (its weight at its peak
+    cell in the heatmap's positive term, 1 elsewhere; two boxes on one cell: the larger).
     """
     k = max_objects
     hm = np.zeros((grid.height, grid.width), np.float32)
     out = {"heatmap": hm, "index": np.zeros(k, np.int64), "mask": np.zeros(k, bool), "offset": np.zeros((k, 2), np.float32),
            "z": np.zeros((k, 1), np.float32), "size": np.zeros((k, 3), np.float32), "rot": np.zeros((k, 2), np.float32)}
-    n = 0
-    for b in np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7):
+    boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)
+    if weights is not None:
+        weights = np.asarray(weights, np.float32).reshape(-1)
+        if len(weights) != len(boxes):
+            raise ValueError(f"build_targets: {len(weights)} weights for {len(boxes)} boxes")
+        out["weight"] = np.zeros(k, np.float32)
+        out["pos_weight"] = np.ones((grid.height, grid.width), np.float32)
+    n, peaks = 0, set()
+    for j, b in enumerate(boxes):
         if n >= k:
             break
         c = _cell_and_radius(b, grid, min_overlap, min_radius)
@@ -101,20 +111,28 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
         out["z"][n] = b[2]
         out["size"][n] = np.log(b[3:6])
         out["rot"][n] = (math.sin(b[6]), math.cos(b[6]))
+        if weights is not None:
+            out["weight"][n] = weights[j]
+            pw = out["pos_weight"]
+            pw[iy, ix] = max(pw[iy, ix], weights[j]) if (iy, ix) in peaks else weights[j]
+            peaks.add((iy, ix))
         n += 1
     return out
 
 
 def batch_targets(gt_boxes, gt_mask, grid: BEVGrid, max_objects: int, min_overlap: float = 0.1, min_radius: int = 2,
-                  dc_boxes=None, dc_mask=None) -> dict:
+                  dc_boxes=None, dc_mask=None, gt_weights=None) -> dict:
     """(B, G, 7) padded GT tensors + (B, G) mask -> dict of stacked target tensors (same device);
-    with don't-care boxes (B, K, 7) + mask also ``ignore`` (B, H, W) bool (``dont_care_map``)."""
+    with don't-care boxes (B, K, 7) + mask also ``ignore`` (B, H, W) bool (``dont_care_map``);
+    with ``gt_weights`` (B, G) also ``weight`` and ``pos_weight`` (``build_targets``)."""
     import torch
 
     dev = gt_boxes.device
     boxes = gt_boxes.detach().cpu().numpy()
     mask = gt_mask.detach().cpu().numpy()
-    per = [build_targets(boxes[b][mask[b]], grid, max_objects, min_overlap, min_radius) for b in range(len(boxes))]
+    w = None if gt_weights is None else gt_weights.detach().cpu().numpy()
+    per = [build_targets(boxes[b][mask[b]], grid, max_objects, min_overlap, min_radius,
+                         None if w is None else w[b][mask[b]]) for b in range(len(boxes))]
     if dc_boxes is not None:
         dcb, dcm = dc_boxes.detach().cpu().numpy(), dc_mask.detach().cpu().numpy()
         for b, p in enumerate(per):
