@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     scns = ds.scenarios[:a.scenarios] if a.scenarios else ds.scenarios
     for scn in scns:
         ego = scn.cavs[0]
-        motions = [ds.sample(scn, t, ego, cfg.wild).ego_motion for t in range(1, len(scn))]
+        motions = [ds.ego_motion(scn, t, ego) for t in range(1, len(scn))]
         after = tuple(k for k in AFTER if k <= len(motions))  # a short scenario: the counts it holds
         for k, v in kept(motions, bev_range, cell, after).items():
             pooled[k] += v

@@ -656,13 +656,16 @@ class CoopDataset:
                                      _speed(meta, scn, a, ta)))
         self.stats["dropped_messages"] += len(dropped)
 
-        if t > 0:
-            prev = np.asarray(self._meta(scn, ego, t - 1)["lidar_pose"], dtype=np.float64)
-            motion = relative_transform(prev, ego_pose)  # T(ego at t-1 -> ego at t)
-        else:
-            motion = np.eye(4)
-        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, motion, t == 0, dropped, gt_class,
-                      dc_boxes, gt_age)
+        return Sample(scn.split, scn.name, t, scn.stems[t], ego, agents, gt, ids, self.ego_motion(scn, t, ego), t == 0,
+                      dropped, gt_class, dc_boxes, gt_age)
+
+    def ego_motion(self, scn: Scenario, t: int, ego: int) -> np.ndarray:
+        """(4, 4) T(ego at t-1 -> ego at t) from the frame yamls' true LiDAR poses (identity at
+        frame 0), without reading a cloud."""
+        if t == 0:
+            return np.eye(4)
+        prev, now = (np.asarray(self._meta(scn, ego, k)["lidar_pose"], dtype=np.float64) for k in (t - 1, t))
+        return relative_transform(prev, now)
 
     def _all_gt(self, scn: Scenario, t: int, ego: int, ego_pose: np.ndarray, members: list):
         """``data.gt: all``: every vehicle of the world state within the evaluation range (ego

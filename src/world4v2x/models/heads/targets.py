@@ -83,7 +83,8 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
     sub-cell offset; ``z`` (K, 1); ``size`` (K, 3) log sizes; ``rot`` (K, 2) sin, cos.
     Boxes whose centre lies off the grid are skipped. With ``weights`` (M,) also ``weight`` (K,)
     (each target's weight in the regressions) and ``pos_weight`` (H, W) (its weight at its peak
-    cell in the heatmap's positive term, 1 elsewhere; two boxes on one cell: the larger).
+    cell in the heatmap's positive term, the only cells that term reads; 0 elsewhere; two boxes on
+    one cell: the larger).
     """
     k = max_objects
     hm = np.zeros((grid.height, grid.width), np.float32)
@@ -95,8 +96,8 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
         if len(weights) != len(boxes):
             raise ValueError(f"build_targets: {len(weights)} weights for {len(boxes)} boxes")
         out["weight"] = np.zeros(k, np.float32)
-        out["pos_weight"] = np.ones((grid.height, grid.width), np.float32)
-    n, peaks = 0, set()
+        out["pos_weight"] = np.zeros((grid.height, grid.width), np.float32)
+    n = 0
     for j, b in enumerate(boxes):
         if n >= k:
             break
@@ -113,9 +114,7 @@ def build_targets(gt_boxes: np.ndarray, grid: BEVGrid, max_objects: int, min_ove
         out["rot"][n] = (math.sin(b[6]), math.cos(b[6]))
         if weights is not None:
             out["weight"][n] = weights[j]
-            pw = out["pos_weight"]
-            pw[iy, ix] = max(pw[iy, ix], weights[j]) if (iy, ix) in peaks else weights[j]
-            peaks.add((iy, ix))
+            out["pos_weight"][iy, ix] = max(out["pos_weight"][iy, ix], weights[j])
         n += 1
     return out
 
